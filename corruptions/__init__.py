@@ -1,0 +1,1 @@
+"""viobench.corruptions: filled in by a later issue (see docs/ARCHITECTURE.md)."""

@@ -1,0 +1,1 @@
+"""viobench.leaderboard: filled in by a later issue (see docs/ARCHITECTURE.md)."""

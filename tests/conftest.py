@@ -1,0 +1,31 @@
+"""Test-wide setup: an isolated embedded-dataset cache, and shared fixtures."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+# Tests never touch the user's real cache: the embedded dataset renders into a temporary root, once.
+_CACHE = Path(tempfile.mkdtemp(prefix="viobench-test-cache-"))
+os.environ["VIOBENCH_DATA"] = str(_CACHE)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(scope="session")
+def embedded_root() -> Path:
+    """The test session's embedded cache root ($VIOBENCH_DATA)."""
+    return _CACHE
+
+
+@pytest.fixture(scope="session")
+def prepared_04(embedded_root: Path) -> Path:
+    """Embedded sequence 04 rendered into the session cache (271 frames, both gray cameras)."""
+    from viobench.data import cache
+
+    cache.prepare_sequence("04", embedded_root, progress=False)
+    return embedded_root

@@ -1,0 +1,31 @@
+"""The KITTI data layer: records, readers, the embedded dataset and its cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from viobench.data.errors import DataError, MissingImuError, Notice
+from viobench.data.records import Calibration, ImuStream, Sequence, SourceInfo
+
+__all__ = ["Calibration", "DataError", "ImuStream", "MissingImuError", "Notice", "Sequence", "SourceInfo",
+           "open_sequence"]
+
+
+def open_sequence(name: str, root: str | Path | None = None, raw_root: str | Path | None = None,
+                  progress: bool = True) -> Sequence:
+    """Open a sequence: from a KITTI root when `root` is given, else from the embedded dataset.
+
+    The embedded dataset is rendered into the user cache (`viobench.data.cache.default_root()`) on first
+    use, with a progress bar; later calls read the cache.
+    """
+    from viobench.data import cache, embedded
+    from viobench.data.odometry import load_sequence
+
+    if root is None:
+        name = embedded.resolve_names(name)[0]
+        root = cache.default_root()
+        if not cache.is_prepared(root, name):
+            result = cache.prepare_sequence(name, root, progress=progress)
+            if result.status == "skipped":
+                raise DataError(root, result.message)
+    return load_sequence(root, name, raw_root=raw_root)
