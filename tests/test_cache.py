@@ -21,7 +21,7 @@ def test_layout_without_images_loads_through_the_kitti_reader(tmp_path, name):
     assert len(seq) == info.frames
     assert seq.poses.shape == (info.frames, 4, 4)
     assert seq.path_length_m == pytest.approx(info.path_length_m)
-    assert seq.imu is not None and seq.imu.rate_hz == pytest.approx(100, rel=0.05)
+    assert seq.imu is not None and seq.imu.nominal_rate_hz == 100 and 95 < seq.imu.rate_hz < 100
     assert len(seq.imu) == 10 * (info.frames - 1) + 1
     np.testing.assert_array_equal(seq.imu.t[::10], seq.timestamps)
     np.testing.assert_allclose(seq.imu.acc, embedded.imu_rows(name)[:, :3])
@@ -29,13 +29,20 @@ def test_layout_without_images_loads_through_the_kitti_reader(tmp_path, name):
     assert seq.image_size is None and seq.cameras == ()
 
 
-@pytest.mark.parametrize("name", ["04", "07", "10"])
-def test_gyro_yaw_rate_follows_ground_truth(tmp_path, name):
-    """The real IMU and the real poses agree: yaw rate correlation >= 0.99 (measured 0.998-0.999)."""
-    from viobench.data.checks import yaw_rate_correlation
+@pytest.mark.parametrize("name,lag_s", [("07", 0.0), ("10", 0.0), ("04", 0.06)])
+def test_gyro_yaw_rate_follows_ground_truth(tmp_path, name, lag_s):
+    """The real IMU and the real poses agree: yaw-rate correlation >= 0.99.
+
+    07 and 10 reach 0.998 as read. 04 is a straight drive (yaw-rate std 0.0065 rad/s, the size of the
+    noise) and reaches 0.946 as read; the KITTI IMU trails the ground truth by about 0.06 s, and with that
+    lag 04 reaches 0.992. The readers never shift timestamps; the lag is a check-time parameter.
+    """
+    from viobench.data.checks import yaw_rate_correlation, yaw_rate_residual_rms
 
     cache.write_layout(name, tmp_path)
-    assert yaw_rate_correlation(load_sequence(tmp_path, name)) >= 0.99
+    seq = load_sequence(tmp_path, name)
+    assert yaw_rate_correlation(seq, lag_s=lag_s) >= 0.99
+    assert yaw_rate_residual_rms(seq, lag_s=0.06) < 0.005
 
 
 @pytest.mark.slow
@@ -90,7 +97,8 @@ def test_interrupted_prepare_resumes_to_the_same_checksums(prepared_04, tmp_path
     assert not cache.manifest_path(root, "04").exists() and not cache.is_prepared(root, "04")
     monkeypatch.setattr(cache, "_render_chunk", real)
     res = cache.prepare_sequence("04", root, jobs=1, progress=False)
-    assert res.status == "prepared" and res.rendered == 100 and res.reused == 2 * 271 - 100
+    # the interrupted run finished chunks 0-11 (frames 0-191), so 21 of the 100 missing frames are done
+    assert res.status == "prepared" and res.rendered == 100 - 21 and res.reused == 2 * 271 - 79
     got = json.loads(cache.manifest_path(root, "04").read_text())
     assert got["checksum"] == want["checksum"] and got["images"] == want["images"]
 

@@ -41,7 +41,8 @@ def _data_info(args: argparse.Namespace) -> int:
     names = embedded.resolve_names(args.sequences) if args.sequences else (
         list(embedded.SEQUENCES) if embedded_root else list_sequences(root))
     print(f"root: {root}")
-    header = f"{'seq':<4} {'frames':>6} {'duration_s':>10} {'path_m':>8} {'imu_hz':>6} {'images':>11}  source"
+    header = (f"{'seq':<4} {'frames':>6} {'duration_s':>10} {'path_m':>8} {'imu_hz':>6} {'measured':>8} "
+              f"{'images':>11}  source")
     print(header)
     print("-" * len(header))
     for name in names:
@@ -50,13 +51,14 @@ def _data_info(args: argparse.Namespace) -> int:
             note = "not renderable (no calibration)" if not i.renderable else \
                 f"not prepared: viobench data prepare --sequences {name}"
             imu = "100" if i.has_imu else "-"
-            print(f"{name:<4} {i.frames:>6} {i.duration_s:>10.1f} {i.path_length_m:>8.1f} {imu:>6} {'-':>11}  "
+            print(f"{name:<4} {i.frames:>6} {i.duration_s:>10.1f} {i.path_length_m:>8.1f} {imu:>6} {'-':>8} {'-':>11}  "
                   f"embedded ({note})")
             continue
         seq = load_sequence(root, name, raw_root=args.raw_root)
         size = f"{seq.image_size[0]}x{seq.image_size[1]}" if seq.image_size else "-"
-        imu = _fmt(seq.imu.rate_hz, 0) if seq.imu is not None else "-"
-        print(f"{name:<4} {len(seq):>6} {seq.duration_s:>10.1f} {_fmt(seq.path_length_m):>8} {imu:>6} {size:>11}  "
+        imu = _fmt(seq.imu.nominal_rate_hz, 0) if seq.imu is not None and seq.imu.nominal_rate_hz else "-"
+        measured = _fmt(seq.imu.rate_hz, 1) if seq.imu is not None else "-"
+        print(f"{name:<4} {len(seq):>6} {seq.duration_s:>10.1f} {_fmt(seq.path_length_m):>8} {imu:>6} {measured:>8} {size:>11}  "
               f"{seq.source.kind}")
         for n in seq.notices:
             print(f"     note: {n}")

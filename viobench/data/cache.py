@@ -10,6 +10,7 @@ Every file is written to a temporary name and renamed; an interrupted prepare re
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import time
@@ -155,11 +156,12 @@ def _write_imu(root: Path, name: str) -> str | None:
     if rows is None:
         return None
     rel = f"imus/{name}.mat"
-    path = root / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.mat")
-    scipy.io.savemat(tmp, {"imu_data_interp": rows}, format="5", do_compression=False)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, {"imu_data_interp": rows}, format="5", do_compression=False)
+    data = bytearray(buf.getvalue())
+    # The MAT v5 header's 116 text bytes carry a creation time; fix them so the file is reproducible.
+    data[:116] = b"MATLAB 5.0 MAT-file, written by viobench from the embedded KITTI IMU".ljust(116)
+    write_atomic(root / rel, bytes(data))
     return rel
 
 

@@ -51,13 +51,17 @@ class ImuStream:
     acc: np.ndarray  # (M, 3) m/s^2
     gyro: np.ndarray  # (M, 3) rad/s
     source: str = ""
+    nominal_rate_hz: float | None = None  # the rate the source declares (the .mat files: 100 Hz)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
 
     @property
     def rate_hz(self) -> float:
-        """The median sampling rate in Hz."""
+        """The measured sampling rate in Hz, from the median spacing of the timestamps.
+
+        The 100 Hz `.mat` files put 10 samples in each ~0.104 s frame interval, so they measure ~96 Hz.
+        """
         if len(self) < 2:
             return float("nan")
         return float(1.0 / np.median(np.diff(self.t)))

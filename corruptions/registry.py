@@ -1,0 +1,230 @@
+"""The corruption registry: frozen configs, severity ladders, stable seeds and third-party entry points.
+
+A corruption is a class (a subclass of `viobench.corruptions.base.Corruption`) registered under a name with
+`@register_corruption(name, levels=..., paper_level=...)`, or published by another package under the entry
+point group `viobench.corruptions` (the entry point may name the class, or a module whose import registers
+it). `make_config(name, severity, **overrides)` turns a name into a frozen, hashable `CorruptionConfig`.
+
+Seeding rule: every random draw comes from `np.random.default_rng([seed, seq_id, frame, corruption_id])`
+(`frame_rng`), with `seq_id = int(name)` for numeric sequence names and `zlib.crc32(name)` otherwise, and
+`corruption_id = zlib.crc32(corruption name)`. Draws made once per episode use `frame = EPISODE`.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import zlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+ENTRY_POINT_GROUP = "viobench.corruptions"
+EPISODE = 2**32 - 1  # the `frame` slot of draws made once per episode (e.g. the IMU bias)
+PAPER = "paper"  # the severity alias of the paper's setting
+SEVERITIES = (1, 2, 3, 4, 5)
+SEEDING_RULE = "np.random.default_rng([seed, seq_id, frame, corruption_id])"
+
+
+def stable_id(text: str) -> int:
+    """A stable 32-bit id of a name (zlib.crc32 of its UTF-8 bytes); never Python's salted hash()."""
+    return zlib.crc32(text.encode("utf-8")) & 0xFFFFFFFF
+
+
+def sequence_id(name: str) -> int:
+    """int(name) for numeric KITTI names ('04' -> 4), else stable_id(name)."""
+    return int(name) if name.isdigit() else stable_id(name)
+
+
+def corruption_id(name: str) -> int:
+    return stable_id(name)
+
+
+def frame_rng(seed: int, seq_id: int, frame: int, corr_id: int) -> np.random.Generator:
+    """The generator of one (seed, sequence, frame, corruption): the only source of randomness here."""
+    return np.random.default_rng([int(seed), int(seq_id), int(frame), int(corr_id)])
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return tuple(_freeze(v) for v in value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        raise TypeError("corruption parameters must be scalars or tuples, not dicts")
+    hash(value)
+    return value
+
+
+@dataclass(frozen=True)
+class CorruptionConfig:
+    """What one corruption does: frozen and hashable, so results can name exactly what was applied.
+
+    `params` is a sorted tuple of (name, value) pairs; `fraction` is the probability that a frame is
+    affected; `severity` is the ladder level the parameters came from (1..5, None for a corruption without a
+    ladder); `custom` lists parameters overridden away from that level; `order` is the position when composed.
+    """
+
+    name: str
+    params: tuple[tuple[str, Any], ...] = ()
+    severity: int | None = None
+    fraction: float = 1.0
+    order: int = 0
+    custom: tuple[str, ...] = ()
+    paper_level: int | None = field(default=None, compare=True)
+
+    @property
+    def p(self) -> dict[str, Any]:
+        """The parameters as a dict."""
+        return dict(self.params)
+
+    @property
+    def id(self) -> int:
+        return corruption_id(self.name)
+
+    def describe(self) -> dict[str, Any]:
+        """Everything in the config as a plain dict (a new one on every call)."""
+        sev = self.severity
+        return {
+            "name": self.name,
+            "params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.params},
+            "severity": sev,
+            "severity_name": PAPER if sev is not None and sev == self.paper_level and not self.custom else None,
+            "fraction": self.fraction,
+            "order": self.order,
+            "custom": list(self.custom),
+            "corruption_id": self.id,
+        }
+
+
+@dataclass(frozen=True)
+class CorruptionSpec:
+    """A registered corruption: its class, its severity ladder and which level is the paper's."""
+
+    name: str
+    cls: type
+    levels: dict[int, dict[str, Any]]
+    paper_level: int | None
+    doc: str = ""
+
+
+_REGISTRY: dict[str, CorruptionSpec] = {}
+
+
+def register_corruption(name: str, *, levels: dict[int, dict[str, Any]] | None = None,
+                        paper_level: int | None = None, defaults: dict[str, Any] | None = None,
+                        replace: bool = False):
+    """Class decorator: register a `Corruption` subclass under `name`.
+
+    `levels` maps severity 1..5 to parameter dicts (a `fraction` key sets the fraction of frames affected);
+    without `levels`, `defaults` (or the class attribute `defaults`) is used at every severity. `paper_level`
+    names the level that reproduces the paper's setting (None when the paper has no such corruption).
+    """
+    if not name or "+" in name or "@" in name or name in ("none", "all"):
+        raise ValueError(f"invalid corruption name {name!r}")
+
+    def deco(cls: type) -> type:
+        if name in _REGISTRY and not replace and _REGISTRY[name].cls is not cls:
+            raise ValueError(f"corruption {name!r} is already registered (by {_REGISTRY[name].cls.__qualname__})")
+        lv = levels
+        if lv is None:
+            base = dict(defaults if defaults is not None else getattr(cls, "defaults", {}))
+            lv = {s: dict(base) for s in SEVERITIES}
+        else:
+            missing = [s for s in SEVERITIES if s not in lv]
+            if missing:
+                raise ValueError(f"corruption {name!r}: levels lack severities {missing}")
+        cls.corruption_name = name
+        _REGISTRY[name] = CorruptionSpec(name, cls, {int(k): dict(v) for k, v in lv.items()}, paper_level,
+                                         (cls.__doc__ or "").strip().split("\n")[0])
+        return cls
+
+    return deco
+
+
+def unregister_corruption(name: str) -> None:
+    _REGISTRY.pop(name, None)
+
+
+def _entry_points() -> list:
+    try:
+        return list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
+    except TypeError:  # very old importlib.metadata
+        return list(importlib.metadata.entry_points().get(ENTRY_POINT_GROUP, []))
+
+
+def _load_entry_point(ep) -> None:
+    obj = ep.load()
+    if ep.name not in _REGISTRY and isinstance(obj, type):
+        register_corruption(ep.name)(obj)
+
+
+def get_corruption(name: str) -> CorruptionSpec:
+    """The registered corruption `name`, loading a `viobench.corruptions` entry point of that name if needed."""
+    if name not in _REGISTRY:
+        for ep in _entry_points():
+            if ep.name == name:
+                _load_entry_point(ep)
+                break
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown corruption {name!r}; known: {', '.join(list_corruptions())}")
+    return _REGISTRY[name]
+
+
+def list_corruptions() -> list[str]:
+    """Names of every registered corruption, entry points included (in registration order)."""
+    for ep in _entry_points():
+        if ep.name not in _REGISTRY:
+            try:
+                _load_entry_point(ep)
+            except Exception:  # a broken third-party plugin must not break listing
+                continue
+    return list(_REGISTRY)
+
+
+def resolve_severity(severity: int | str | None, spec: CorruptionSpec) -> int:
+    if severity is None or severity == PAPER:
+        return spec.paper_level if spec.paper_level is not None else 3
+    try:
+        s = int(severity)
+    except (TypeError, ValueError):
+        raise ValueError(f"severity must be 1..5 or {PAPER!r}, got {severity!r}") from None
+    if s not in SEVERITIES:
+        raise ValueError(f"severity must be 1..5 or {PAPER!r}, got {severity!r}")
+    return s
+
+
+def make_config(name: str, severity: int | str | None = None, order: int = 0, **overrides: Any) -> CorruptionConfig:
+    """A frozen config of corruption `name` at `severity` (None or 'paper': the paper's level), with overrides.
+
+    `overrides` may replace any parameter of the level, and `fraction` (the fraction of frames affected).
+    """
+    spec = get_corruption(name)
+    sev = resolve_severity(severity, spec)
+    params = dict(spec.levels[sev])
+    fraction = float(params.pop("fraction", 1.0))
+    custom = []
+    for k, v in overrides.items():
+        if k == "fraction":
+            if float(v) != fraction:
+                custom.append(k)
+            fraction = float(v)
+            continue
+        if k not in params:
+            raise ValueError(f"corruption {name!r} has no parameter {k!r} (has {sorted(params)})")
+        if v != params[k]:
+            custom.append(k)
+        params[k] = v
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"corruption {name!r}: fraction must lie in [0, 1], got {fraction}")
+    frozen = tuple(sorted((k, _freeze(v)) for k, v in params.items()))
+    cfg = CorruptionConfig(name, frozen, sev, fraction, order, tuple(sorted(custom)), spec.paper_level)
+    spec.cls.validate(cfg)
+    return cfg
+
+
+def severity_table(name: str) -> dict[int, dict[str, Any]]:
+    """The parameters at each severity of corruption `name` (a copy)."""
+    return {k: dict(v) for k, v in get_corruption(name).levels.items()}

@@ -1,0 +1,37 @@
+"""The distribution: package-dir mapping, shipped data with its licence, no top-level `baselines`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_mapped_packages_import_under_viobench():
+    import viobench.baselines
+    import viobench.corruptions
+    import viobench.leaderboard
+
+    for mod, folder in ((viobench.corruptions, "corruptions"), (viobench.baselines, "baselines"),
+                        (viobench.leaderboard, "leaderboard")):
+        assert Path(mod.__file__).parent.name in (folder, mod.__name__.rsplit(".", 1)[1])
+
+
+@pytest.mark.slow
+def test_wheel_contents(tmp_path):
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(REPO)],
+                   check=True, capture_output=True)
+    wheel = next(tmp_path.glob("viobench-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    for must in ("viobench/corruptions/__init__.py", "viobench/baselines/__init__.py",
+                 "viobench/leaderboard/__init__.py", "viobench/data/assets/kitti_odometry.tar.xz",
+                 "viobench/data/assets/LICENSE-DATA", "viobench/data/assets/LICENSE-CC-BY-NC-SA-3.0.txt"):
+        assert must in names, must
+    tops = {n.split("/", 1)[0] for n in names if not n.split("/", 1)[0].endswith(".dist-info")}
+    assert tops == {"viobench"}, tops
+    assert wheel.stat().st_size < 8_000_000
