@@ -1,10 +1,10 @@
 """Benchmark: rendered frames per second of viobench's procedural KITTI renderer, on one core.
 
-    python benchmarks/bench_render.py [--frames N] [--sequence 04] [--kitti-root DIR] [--depth]
+    python benchmarks/bench_render.py [--frames N] [--sequence 04] [--synthetic] [--depth]
 
-Uses the real KITTI ground-truth poses and intrinsics of ``--sequence`` when ``--kitti-root`` (default
-/work/shared/data/kitti) has them, else a synthetic trajectory with the intrinsics of sequence 04
-(fx=fy=707.0912, cx=601.8873, cy=183.1104, 1226x370).
+Uses the real KITTI ground-truth poses and intrinsics of ``--sequence`` shipped with the embedded
+dataset (the same world and camera that `viobench data prepare` renders); ``--synthetic`` uses a
+synthetic drive with the intrinsics of sequence 04 (fx=fy=707.0912, cx=601.8873, cy=183.1104, 1226x370).
 """
 
 from __future__ import annotations
@@ -16,12 +16,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import machine  # noqa: E402
 
 from viobench.data.render import Renderer  # noqa: E402
 from viobench.data.world import build_world  # noqa: E402
@@ -45,45 +47,34 @@ def synthetic_poses(n: int = 600) -> np.ndarray:
     return np.array(out)
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--sequence", default="04")
-    ap.add_argument("--kitti-root", default="/work/shared/data/kitti")
+    ap.add_argument("--synthetic", action="store_true", help="a synthetic drive instead of the real poses")
     ap.add_argument("--depth", action="store_true", help="also return the depth map")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=None, help="world seed (default: the cache's seed)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
 
-    root = Path(args.kitti_root)
-    pose_file = root / "odometry" / "poses" / f"{args.sequence}.txt"
-    calib_file = root / "odometry" / "sequences" / args.sequence / "calib.txt"
-    if pose_file.exists() and calib_file.exists():
-        poses = kitti_rows_to_poses(np.loadtxt(pose_file))
-        P0 = next(l for l in calib_file.read_text().splitlines() if l.startswith("P0:"))
-        K = np.array([float(v) for v in P0.split()[1:]]).reshape(3, 4)[:, :3]
-        W, H = (1241, 376) if args.sequence in ("00", "01", "02") else (1226, 370)
+    if not args.synthetic:
+        from viobench.data import cache
+
+        poses, P0, _ = cache._pose_and_calib(args.sequence)
+        K = P0[:, :3]
+        W, H = cache.IMAGE_SIZE[args.sequence]
+        seed = cache.WORLD_SEED + int(args.sequence) if args.seed is None else args.seed
         source = f"KITTI {args.sequence} ground truth ({len(poses)} poses)"
     else:
         poses = synthetic_poses()
         K, W, H = K04, 1226, 370
+        seed = args.seed or 0
         source = "synthetic trajectory (KITTI 04 intrinsics)"
 
-    print(f"cpu: {cpu_model()} ({os.cpu_count()} logical cpus visible; cv2 threads={cv2.getNumThreads()})")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, opencv {cv2.__version__}")
+    print(f"machine: {machine()}; cv2 threads={cv2.getNumThreads()}")
     print(f"poses: {source}; image {W}x{H}")
     t0 = time.perf_counter()
-    world = build_world(poses, args.seed)
+    world = build_world(poses, seed)
     t1 = time.perf_counter()
     ren = Renderer(world, K, W, H)
     t2 = time.perf_counter()

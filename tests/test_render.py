@@ -175,7 +175,7 @@ def test_feature_tracking_recovers_rotation(renderer, drive):
 
 
 def test_feature_tracking_on_real_kitti_04_poses():
-    poses = kitti_rows_to_poses(np.loadtxt(DATA / "kitti_04_poses.txt"))
+    poses = kitti_rows_to_poses(np.loadtxt(DATA / "kitti_04" / "poses" / "04.txt"))
     r = Renderer(build_world(poses, seed=0), K04, W04, H04)
     k = 150
     err = _rotation_error_deg(r.render(poses[k]), r.render(poses[k + 1]), poses[k], poses[k + 1])

@@ -71,9 +71,13 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 def _renderer_version() -> str:
-    from viobench.data import render
+    """A fingerprint of the world and renderer code: any change to it invalidates rendered caches."""
+    from viobench.data import render, textures, world
 
-    return str(getattr(render, "RENDER_VERSION", "1"))
+    h = hashlib.sha256()
+    for mod in (world, textures, render):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _pose_and_calib(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
