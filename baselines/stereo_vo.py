@@ -105,9 +105,9 @@ class StereoTracker:
     used to seed the optical flow), then `commit(output)` with the 4x4 T_prev_cur the caller output.
     """
 
-    def __init__(self, K: np.ndarray, baseline_m: float, *, max_features: int = 800, grid: tuple[int, int] = (8, 4),
-                 quality: float = 0.005, min_distance: int = 8, lk_window: int = 21, lk_levels: int = 3,
-                 fb_threshold: float = 1.0, stereo_dy: float = 1.5, min_disparity: float = 1.0,
+    def __init__(self, K: np.ndarray, baseline_m: float, *, max_features: int = 500, grid: tuple[int, int] = (8, 4),
+                 quality: float = 0.005, min_distance: int = 8, lk_window: int = 15, lk_levels: int = 3,
+                 fb_threshold: float = 1.0, stereo_dy: float = 1.5, stereo_check: bool = False, min_disparity: float = 1.0,
                  ransac_px: float = 1.5, ransac_iters: int = 150, min_inliers: int = 12,
                  max_translation_m: float = 6.0, denoise: str = "auto", blur_scale: str | float = "auto",
                  sharp_threshold: float = 1.2, sigma_floor_px: float = 0.25):
@@ -123,6 +123,7 @@ class StereoTracker:
         self.lk_levels = int(lk_levels)
         self.fb_threshold = float(fb_threshold)
         self.stereo_dy = float(stereo_dy)
+        self.stereo_check = bool(stereo_check)
         self.min_disparity = float(min_disparity)
         self.ransac_px = float(ransac_px)
         self.ransac_iters = int(ransac_iters)
@@ -183,10 +184,12 @@ class StereoTracker:
         guess[:, 0] -= 5.0 * scale  # a small prior disparity
         pr, st, _ = cv2.calcOpticalFlowPyrLK(pyr_l, pyr_r, pts, guess.copy(), winSize=win, maxLevel=self.lk_levels,
                                              criteria=self._crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        pb, st2, _ = cv2.calcOpticalFlowPyrLK(pyr_r, pyr_l, pr, pts.copy(), winSize=win, maxLevel=self.lk_levels,
-                                              criteria=self._crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        ok = (st.ravel() == 1) & (st2.ravel() == 1)
-        ok &= np.linalg.norm(pb - pts, axis=1) < self.fb_threshold * max(scale, 0.5)
+        ok = st.ravel() == 1
+        if self.stereo_check:  # right -> left round trip (the epipolar |dy| test below usually suffices)
+            pb, st2, _ = cv2.calcOpticalFlowPyrLK(pyr_r, pyr_l, pr, pts.copy(), winSize=win,
+                                                  maxLevel=self.lk_levels, criteria=self._crit,
+                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            ok &= (st2.ravel() == 1) & (np.linalg.norm(pb - pts, axis=1) < self.fb_threshold * max(scale, 0.5))
         ok &= np.abs(pr[:, 1] - pts[:, 1]) < self.stereo_dy * max(scale, 0.5)
         d = (pts[:, 0] - pr[:, 0]) / scale  # disparity in native pixels
         ok &= d > self.min_disparity
@@ -321,13 +324,13 @@ class StereoTracker:
 class StereoVO:
     """Frame-to-frame stereo visual odometry; constant velocity over omitted / failed frames.
 
-    Parameters: `max_features` (800), `ransac_px` (1.5 px), `min_inliers` (12), `max_lost` (50 consecutive
+    Parameters: `max_features` (500), `ransac_px` (1.5 px), `min_inliers` (12), `max_lost` (50 consecutive
     valid frames without an estimate before "lost track"), `denoise` ("auto" | "always" | "never"),
     `blur_scale` ("auto" or a fixed image scale), `fail_inflation` (covariance factor per failed frame);
     the remaining `StereoTracker` keywords pass through `tracker`.
     """
 
-    def __init__(self, max_features: int = 800, ransac_px: float = 1.5, min_inliers: int = 12, max_lost: int = 50,
+    def __init__(self, max_features: int = 500, ransac_px: float = 1.5, min_inliers: int = 12, max_lost: int = 50,
                  denoise: str = "auto", blur_scale: str | float = "auto", fail_inflation: float = 4.0,
                  tracker: dict | None = None):
         self.cfg = dict(max_features=max_features, ransac_px=ransac_px, min_inliers=min_inliers, denoise=denoise,
