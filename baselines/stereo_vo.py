@@ -143,13 +143,14 @@ class StereoTracker:
         self.last = TrackResult(False, reason="not started")
 
     # ------------------------------------------------------------------ per-image work
-    def _scale_for(self, img: np.ndarray) -> float:
+    def _scale_for(self, den: np.ndarray) -> float:
+        """The processing scale for a (denoised) image: coarse when blur has removed the fine detail."""
         if self.blur_scale == "auto":
-            return 0.5 if sharpness(img) < self.sharp_threshold else 1.0
+            sh = sharpness(den)
+            return 1.0 if sh >= self.sharp_threshold else (0.5 if sh >= 0.5 * self.sharp_threshold else 0.25)
         return float(self.blur_scale)
 
     def _prep(self, img: np.ndarray, scale: float) -> np.ndarray:
-        img, _ = preprocess(img, self.denoise)
         if scale != 1.0:
             img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         return img
@@ -283,8 +284,10 @@ class StereoTracker:
         if int(obs.get("image_valid", 1)) == 0:
             self.last = TrackResult(False, reason="frame omitted")
             return self.last
-        left_raw, right_raw = obs["image"], obs["image_right"]
-        scale = self.kf.scale if self.kf is not None else self._scale_for(left_raw)
+        left_raw = preprocess(obs["image"], self.denoise)[0]
+        right_raw = preprocess(obs["image_right"], self.denoise)[0]
+        new_scale = self._scale_for(left_raw)
+        scale = self.kf.scale if self.kf is not None else new_scale
         left = self._prep(left_raw, scale)
         pyr = self._pyr(left)
         res = TrackResult(False, reason="no keyframe yet")
@@ -298,7 +301,6 @@ class StereoTracker:
                 else:
                     res.T_prev_cur = T_prev_cur
         # the current frame becomes the next keyframe when it has enough stereo points
-        new_scale = self._scale_for(left_raw)
         if new_scale != scale:
             left = self._prep(left_raw, new_scale)
             pyr = None

@@ -34,6 +34,7 @@ Registration: importing this module registers `viobench/KITTI-v0` (entry point `
 
 from __future__ import annotations
 
+import warnings
 from collections import OrderedDict
 from collections.abc import Mapping
 from typing import Any
@@ -147,6 +148,11 @@ class ReplayEnv(gym.Env):
             hi = np.searchsorted(t, self._ts[1:], side="right")
             count = hi - lo
             self.imu_truncated_windows = int((count > K).sum())
+            if self.imu_truncated_windows:
+                warnings.warn(f"sequence {self.sequence.name}: {self.imu_truncated_windows} frame intervals hold more "
+                              f"than imu_window={K} IMU samples (up to {int(count.max())}); only the {K} samples "
+                              f"nearest each frame are observed. Pass imu_window={int(count.max())} to keep them all.",
+                              stacklevel=3)
             lo = np.where(count > K, hi - K, lo)  # keep the K samples nearest the frame
             count = np.minimum(count, K)
             j = np.arange(K)

@@ -51,7 +51,7 @@ CREATE INDEX IF NOT EXISTS records_grid ON records (model, corruption, sequence,
 """
 
 
-class StoreError(RuntimeError):
+class StoreError(ValueError):
     """The output folder's store cannot be used (e.g. results.sqlite belongs to another program)."""
 
 

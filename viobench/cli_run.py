@@ -1,0 +1,183 @@
+"""`viobench run ...` (the benchmark grid) and `viobench list models|corruptions|sequences`.
+
+    viobench run --model M[,M2] [--corruption C[,C2...]] [--severity S[,S2]] [--sequences 04,07,10]
+                 [--seeds 0,1,2] [--dataset embedded|kitti] [--root R] [--raw-root RAW] [--out DIR]
+                 [--jobs N] [--frames START:STOP] [--config KEY=VALUE ...] [--alignment se3]
+                 [--trajectory-plot] [--retry-failed] [--quiet]
+    viobench list models | corruptions | sequences [--root R]
+
+`--corruption` takes comma-separated corruption strings, each one cell: `none`, a built-in (`blur`), a
+composition (`occlusion+imu_noise`, `blur@5`) or `all` (every built-in at once). `every` stands for the 7
+conditions none, frame_omission, occlusion, blur, imu_noise, imu_dropout and all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _csv(text: str | None) -> list[str]:
+    return [t.strip() for t in (text or "").split(",") if t.strip()]
+
+
+def _config(pairs: list[str] | None) -> dict:
+    cfg = {}
+    for p in pairs or []:
+        k, sep, v = p.partition("=")
+        if not sep or not k.strip():
+            raise ValueError(f"--config takes KEY=VALUE, got {p!r}")
+        try:
+            cfg[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            cfg[k.strip()] = v
+    return cfg
+
+
+def _fmt(v, digits: int = 3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _run(args: argparse.Namespace) -> int:
+    from viobench.runner import LocalExecutor, make_cells, run_grid
+
+    seeds = []
+    for s in _csv(args.seeds) or ["0"]:
+        try:
+            seeds.append(int(s))
+        except ValueError:
+            raise ValueError(f"--seeds takes comma-separated integers, got {args.seeds!r}") from None
+    cells = make_cells(_csv(args.model), _csv(args.corruption) or ["none"], _csv(args.severity) or [None],
+                       _csv(args.sequences), seeds, dataset=args.dataset, root=args.root, raw_root=args.raw_root,
+                       model_config=_config(args.config), frames=args.frames, alignment=args.alignment,
+                       progress=not args.quiet)
+    out = Path(args.out)
+    print(f"viobench run: {len(cells)} cell(s) -> {out}", file=sys.stderr)
+    summary = run_grid(cells, out, LocalExecutor(args.jobs), progress=not args.quiet, plot=args.trajectory_plot,
+                       retry_failed=args.retry_failed)
+    for p in summary.problems:
+        print(f"warning: {p}", file=sys.stderr)
+    if summary.skipped:
+        print(f"{len(summary.skipped)} cell(s) already stored, skipped"
+              + (" (use --retry-failed to rerun failed ones)" if not args.retry_failed else ""))
+    if summary.records:
+        print(f"{'model':<14} {'corruption':<22} {'sev':>5} {'seq':>4} {'seed':>4} {'status':<6} "
+              f"{'ATE_m':>8} {'t_rel_%':>8} {'r_rel':>7} {'ms/frame':>8}")
+        for r in summary.records:
+            s = r.summary()
+            sev = "paper" if s["severity"] is None else str(s["severity"])
+            print(f"{s['model']:<14} {s['corruption']:<22} {sev:>5} {s['sequence']:>4} {s['seed']:>4} "
+                  f"{s['status']:<6} {_fmt(s['ate_trans_m']):>8} {_fmt(s['t_rel_pct'], 2):>8} "
+                  f"{_fmt(s['r_rel_deg_per_100m'], 2):>7} {_fmt(s['ms_per_frame'], 1):>8}")
+            if not r.ok:
+                print(f"    failed: {r.reason}")
+            if r.files.get("plot"):
+                print(f"    plot: {out / r.files['plot']}")
+    failed = len(summary.failed)
+    print(f"ran {len(summary.records)}, skipped {len(summary.skipped)}, failed {failed}; "
+          f"store: {out / 'results.sqlite'}")
+    return 0
+
+
+def _list(args: argparse.Namespace) -> int:
+    what = args.what
+    if what == "models":
+        from viobench.registry import get_model_entry, list_models
+
+        names = list_models()
+        if not names:
+            print("no models registered")
+        for n in names:
+            e = get_model_entry(n)
+            req = ",".join(e.requires) or "-"
+            src = "" if e.source == "viobench" else f"  [{e.source}]"
+            print(f"{n:<20} requires {req:<12} {e.description}{src}")
+    elif what == "corruptions":
+        from viobench.corruptions import ALL_ORDER, get_corruption, list_corruptions
+
+        for n in list_corruptions():
+            print(f"{n:<16} {get_corruption(n).doc}")
+        print(f"{'all':<16} all of {' + '.join(ALL_ORDER)}, at once (one cell)")
+        print(f"{'every':<16} (viobench run only) the 7 conditions: none, {', '.join(ALL_ORDER)}, all")
+    else:
+        from viobench.data import cache, embedded
+        from viobench.data.odometry import list_sequences
+
+        if args.root:
+            for n in list_sequences(args.root):
+                print(n)
+            return 0
+        root = cache.default_root()
+        split = {n: s for s in ("train", "test") for n in embedded.SPLITS.get(s, ())}
+        for n in embedded.SEQUENCES:
+            i = embedded.info(n)
+            state = "prepared" if cache.is_prepared(root, n) else (
+                "renders on first use" if i.renderable else "not renderable")
+            print(f"{n}  {split.get(n, '-'):<5} {i.frames:>5} frames  {i.path_length_m:>8.1f} m  "
+                  f"imu {'yes' if i.has_imu else 'no ':<3}  {state}")
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Add `run` and `list` to the `viobench` command's subparsers."""
+    p = subparsers.add_parser("run", help="run a model over the corruption x sequence x seed grid",
+                              description=__doc__.split("\n\n")[1] if __doc__ else None,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="registered model name(s), comma-separated (viobench list models)")
+    p.add_argument("--corruption", default="none",
+                   help="comma-separated corruption strings, one cell each: none, blur, occlusion+imu_noise, "
+                        "blur@5, all (every built-in at once), or 'every' (none, the 5 single ones, all) "
+                        "(default: none)")
+    p.add_argument("--severity", default=None, help="1..5 or 'paper', comma-separated (default: paper)")
+    p.add_argument("--sequences", default=None, help="comma-separated (default: the test split 04,07,10)")
+    p.add_argument("--seeds", default="0", help="comma-separated corruption seeds (default: 0)")
+    p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
+                   help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
+    p.add_argument("--root", default=None, help="data root (kitti: required; embedded: the cache root)")
+    p.add_argument("--raw-root", default=None, help="a KITTI raw root for IMU")
+    p.add_argument("--out", default="results", help="output folder (default: ./results)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 0 = one per CPU)")
+    p.add_argument("--frames", default=None,
+                   help="START:STOP, a frame slice of every sequence (e.g. 0:100); part of the cell's identity")
+    p.add_argument("--config", action="append", metavar="KEY=VALUE",
+                   help="model configuration (VALUE parsed as JSON, else a string); repeatable")
+    p.add_argument("--alignment", choices=["se3", "sim3", "origin", "none"], default="se3",
+                   help="alignment of ATE/RPE (default se3)")
+    p.add_argument("--trajectory-plot", action="store_true",
+                   help="also write plots/<cell>.png: top view (x-z) of ground truth vs the estimate")
+    p.add_argument("--retry-failed", action="store_true", help="rerun cells whose stored record failed")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run)
+
+    ls = subparsers.add_parser("list", help="list registered models, corruptions or sequences")
+    ls.add_argument("what", choices=["models", "corruptions", "sequences"])
+    ls.add_argument("--root", default=None, help="sequences: list a KITTI root instead of the embedded dataset")
+    ls.set_defaults(func=_list)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="viobench")
+    add_parser(ap.add_subparsers(dest="command", required=True))
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m viobench.cli_run run ...`: the same commands without the rest of the CLI."""
+    from viobench.store import StoreError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, KeyError, OSError, StoreError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"viobench: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("viobench: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
