@@ -103,6 +103,9 @@ def _data_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="viobench", description="Visual-inertial odometry under sensor degradation, on KITTI.")
     ap.add_argument("--version", action="version", version=f"viobench {__version__}")
@@ -132,12 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=func)
 
-    try:
-        from viobench.cli_corruptions import add_parser as add_corruptions
-    except ImportError:
-        add_corruptions = None
-    if add_corruptions is not None:
-        add_corruptions(sub)
+    import importlib
+
+    for module in PLUGGED_COMMANDS:  # each area adds its own subcommands
+        importlib.import_module(module).add_parser(sub)
     return ap
 
 
