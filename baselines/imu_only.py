@@ -24,7 +24,6 @@ import numpy as np
 from viobench.baselines.inertial import (GRAVITY, gravity_from_accel, integrate, pieces, require_calibration,
                                          window_samples)
 from viobench.baselines.stereo_vo import StereoTracker
-from viobench.geometry import make_pose, vec_to_pose
 from viobench.registry import Estimate, SequenceInfo, register_model
 
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from viobench.geometry import invert, make_pose, pose_to_vec
+from viobench.geometry import invert, make_pose, pose_to_vec, vec_to_pose
 from viobench.registry import Estimate, SequenceInfo, register_model
 
 __all__ = ["StereoTracker", "StereoVO", "TrackResult", "preprocess"]
@@ -358,7 +358,6 @@ class StereoVO:
         first = self.t_prev is None
         self.t_prev = t
         pred_vec = self.vel * dt
-        from viobench.geometry import vec_to_pose
         pred = vec_to_pose(pred_vec)
         res = self.tracker.measure(obs, pred)
         if res.ok:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -24,7 +25,11 @@ def test_mapped_packages_import_under_viobench():
 
 @pytest.mark.slow
 def test_wheel_contents(tmp_path):
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(REPO)],
+    # build from a clean copy: setuptools' build/ folder in a working tree can hold stale files
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "tests", ".git",
+                                                             "__pycache__", "results", "out"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(src)],
                    check=True, capture_output=True)
     wheel = next(tmp_path.glob("viobench-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()

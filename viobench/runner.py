@@ -42,14 +42,14 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence as Seq, runtime_checkable
 
 import numpy as np
 
 from viobench.results import ResultRecord, jsonable, now_iso
-from viobench.trajectory_io import kitti_text, tum_text, write_atomic_text
+from viobench.trajectory_io import kitti_text, tum_text
 
 CELL_HASH_VERSION = 1
 DATASETS = ("embedded", "kitti")
@@ -231,6 +231,22 @@ def _prepare_dataset(dataset: str, root: str | None, sequences: list[str], progr
     raise ValueError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
 
 
+def _severities(spec: str, sevs: list[int | None], params: dict | None) -> list[int | None]:
+    """The distinct severities of one corruption string: a level that gives the same configs as the paper's
+    setting is the paper's (None); 'none' has no severity."""
+    from viobench.corruptions import build_configs
+
+    if spec == "none":
+        return [None]
+    paper = build_configs(spec, None, params)
+    out: list[int | None] = []
+    for s in sevs:
+        s = None if s is not None and build_configs(spec, s, params) == paper else s
+        if s not in out:
+            out.append(s)
+    return out
+
+
 def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), severities: Iterable = (None,),
                sequences: Iterable[str] = (), seeds: Iterable[int] = (0,), *, dataset: str = "embedded",
                root: str | Path | None = None, raw_root: str | Path | None = None,
@@ -240,7 +256,8 @@ def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), se
     """The grid model x corruption x severity x sequence x seed, validated, with dataset checksums.
 
     Defaults: the paper's test split (04, 07, 10) of the embedded dataset (rendered now if needed), seed 0,
-    the paper's severity. 'none' runs once whatever the severities. A model that `requires` stereo gets
+    the paper's severity. 'none' runs once whatever the severities, and a severity giving the same
+    configuration as the paper's setting is recorded as the paper's (None). A model that `requires` stereo gets
     stereo observations.
     """
     from viobench.alignment import ALIGNMENTS
@@ -258,14 +275,14 @@ def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), se
         raise ValueError(f"seeds must be non-negative, got {seed_list}")
     if isinstance(frames, str):
         frames = parse_frames(frames)
-    root_s = None if root is None else str(Path(root).expanduser())
+    root_s = None if root is None else str(Path(root).expanduser().resolve())
     names = _prepare_dataset(dataset, root_s, list(sequences), progress)
     sums = {n: dataset_checksum(dataset, root_s, n) for n in names}
     cells: list[Cell] = []
     for e in entries:
         cfg = jsonable({**e.defaults, **(model_config or {})})
         for c in corrs:
-            for sev in ([None] if c == "none" else sevs):
+            for sev in _severities(c, sevs, corruption_params):
                 for n in names:
                     for seed in seed_list:
                         cell = Cell(model=e.name, sequence=n, corruption=c, severity=sev, seed=seed,
@@ -583,8 +600,9 @@ def run_cell(cell: Cell, out: str | Path | None = None, *, plot: bool = False,
                 state = "" if rec.ok else " FAILED"
                 title = f"{cell.label()}{state}"
                 if rec.ok and rec.metrics and rec.metrics.get("ate_trans_m") is not None:
-                    title += f"\nATE {rec.metrics['ate_trans_m']:.2f} m, t_rel " + (
-                        "-" if rec.metrics.get("t_rel_pct") is None else f"{rec.metrics['t_rel_pct']:.2f} %")
+                    title += f"\nATE {rec.metrics['ate_trans_m']:.2f} m ({cell.alignment})"
+                    if rec.metrics.get("t_rel_pct") is not None:
+                        title += f", t_rel {rec.metrics['t_rel_pct']:.2f} %"
                 rec.artifacts[f"plots/{cell.cell_id}.png"] = _plot_png(title, gt, shown, label)
                 rec.files["plot"] = f"plots/{cell.cell_id}.png"
             except Exception as e:  # a plot must never fail a cell
@@ -637,6 +655,18 @@ def execute_task(task: CellTask) -> ResultRecord:
     return run_cell(task.cell, None, plot=task.plot)
 
 
+def _worker_init() -> None:
+    """One thread per worker process for OpenCV and BLAS: the pool already uses the cores."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:
+        pass
+
+
 @runtime_checkable
 class Executor(Protocol):
     """Runs tasks and yields one record per task as they complete (any order). It must turn its own
@@ -652,7 +682,9 @@ class LocalExecutor:
     """In this process when `jobs == 1`, else a `ProcessPoolExecutor` of `jobs` workers (0: one per CPU).
 
     A worker that dies (killed, out of memory) breaks the pool: the pool is rebuilt and the unfinished cells
-    resubmitted; a cell whose worker died twice gets a failed record.
+    resubmitted; a cell caught in `max_worker_deaths` breaks is run once more alone, and gets a failed record
+    if its worker dies then too (so a crashing cell cannot fail its neighbours). `jobs == 1` runs in this
+    process: a crash there ends the grid (stored records stay).
     """
 
     def __init__(self, jobs: int = 1, max_worker_deaths: int = 2):
@@ -667,7 +699,7 @@ class LocalExecutor:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        return ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+        return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
 
     def run(self, tasks: Seq[CellTask]) -> Iterator[ResultRecord]:
         tasks = list(tasks)
@@ -678,44 +710,63 @@ class LocalExecutor:
                 yield execute_task(t)
             return
         deaths: dict[str, int] = {}
-        pending = list(tasks)
+        pending, isolated = list(tasks), []
         while pending:
-            self._pool = self._new_pool(min(self.jobs, len(pending)))
-            futures = {self._pool.submit(execute_task, t): t for t in pending}
-            pending = []
-            broken = False
-            not_done = set(futures)
+            round_, pending = pending, []
+            for t, res in self._round(round_, min(self.jobs, len(round_))):
+                if isinstance(res, ResultRecord):
+                    yield res
+                    continue
+                h = t.cell.hash
+                deaths[h] = deaths.get(h, 0) + 1
+                (isolated if deaths[h] >= self.max_worker_deaths else pending).append(t)
+        for t in isolated:  # alone in a pool of one: a death now is this cell's own
+            for _, res in self._round([t], 1):
+                yield res if isinstance(res, ResultRecord) else failed_record(
+                    t.cell, f"the worker process running this cell died {deaths[t.cell.hash] + 1} times, the last "
+                            "time alone (killed, out of memory, or the model exited the process)", "WorkerDied")
+
+    def _round(self, tasks: list[CellTask], workers: int) -> Iterator[tuple[CellTask, ResultRecord | None]]:
+        """Run tasks in a new pool; yield (task, record), or (task, None) for a task whose worker died."""
+        self._pool = pool = self._new_pool(workers)
+        futures = {pool.submit(execute_task, t): t for t in tasks}
+        broken = False
+        not_done = set(futures)
+        try:
             while not_done:
                 done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
                 for fut in done:
                     t = futures[fut]
                     try:
-                        yield fut.result()
+                        rec = fut.result()
                     except BrokenProcessPool:
                         broken = True
-                        h = t.cell.hash
-                        deaths[h] = deaths.get(h, 0) + 1
-                        if deaths[h] >= self.max_worker_deaths:
-                            yield failed_record(t.cell, f"the worker process running this cell died "
-                                                        f"{deaths[h]} times (killed, or out of memory?)",
-                                                "WorkerDied")
-                        else:
-                            pending.append(t)
+                        yield t, None
                     except Exception as e:  # e.g. a record that would not unpickle
-                        yield failed_record(t.cell, f"executor error: {_error_text(e)}", type(e).__name__)
-            self._pool.shutdown(wait=not broken, cancel_futures=True)
+                        yield t, failed_record(t.cell, f"executor error: {_error_text(e)}", type(e).__name__)
+                    else:
+                        yield t, rec
+        except BaseException:  # Ctrl-C, or the consumer stopped: abandon the cells in flight at once
+            self._kill(pool)
+            raise
+        if self._pool is pool:
             self._pool = None
+            pool.shutdown(wait=not broken, cancel_futures=True)
+
+    def _kill(self, pool: ProcessPoolExecutor) -> None:
+        if self._pool is pool:
+            self._pool = None
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:  # cells in flight are abandoned: they were not stored, a rerun redoes them
+            try:
+                p.terminate()
+            except Exception:
+                pass
 
     def close(self) -> None:
         if self._pool is not None:
-            pool, self._pool = self._pool, None
-            procs = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for p in procs:  # cells in flight are abandoned: they were not stored, a rerun redoes them
-                try:
-                    p.terminate()
-                except Exception:
-                    pass
+            self._kill(self._pool)
 
 
 # ===================================================================== the grid

@@ -1,0 +1,142 @@
+"""Report figures: written as PNG and SVG, non-trivial, from records and small trajectory files."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_report import SEQUENCES, grid_records, make_record
+
+from viobench.geometry import make_pose
+from viobench.store import ResultStore
+from viobench.trajectory_io import write_kitti
+
+DATA = Path(__file__).parent / "data"
+CONDS = ("none", "occlusion", "imu_noise", "all")
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[2] in (3, 4)
+    assert float(np.ptp(img[..., :3])) > 0.5  # not a blank canvas
+    return img.shape[1], img.shape[0]
+
+
+def check_written(paths, min_kb=8):
+    assert sorted(p.suffix for p in paths) == [".png", ".svg"]
+    for p in paths:
+        assert p.stat().st_size > min_kb * 1024, p
+    png = next(p for p in paths if p.suffix == ".png")
+    svg = next(p for p in paths if p.suffix == ".svg")
+    assert svg.read_text()[:200].lstrip().startswith("<?xml") and "</svg>" in svg.read_text()[-100:]
+    assert not list(png.parent.glob(".*.tmp"))
+    return png_size(png)
+
+
+def perturbed(gt: np.ndarray, k: int) -> np.ndarray:
+    """A drifting estimate: a yaw drift and a scale error that grow with k."""
+    n = len(gt)
+    yaw = np.linspace(0, 0.01 * k, n)
+    R = np.stack([[np.cos(yaw), np.zeros(n), np.sin(yaw)], [np.zeros(n), np.ones(n), np.zeros(n)],
+                  [-np.sin(yaw), np.zeros(n), np.cos(yaw)]]).transpose(2, 0, 1)
+    t = np.einsum("nij,nj->ni", R, gt[:, :3, 3]) * (1 + 0.02 * k)
+    return make_pose(np.einsum("nij,njk->nik", R, gt[:, :3, :3]), t)
+
+
+@pytest.fixture(scope="module")
+def traj_store(tmp_path_factory):
+    """A store with trajectory files of one model on sequence 04 (ground truth: tests/data/kitti_04)."""
+    from viobench.data.odometry import read_poses
+
+    tmp = tmp_path_factory.mktemp("traj")
+    root = tmp / "kitti"
+    (root / "poses").mkdir(parents=True)
+    shutil.copy(DATA / "kitti_04/poses/04.txt", root / "poses/04.txt")
+    gt = read_poses(root / "poses/04.txt")
+    out = tmp / "out"
+    with ResultStore(out) as st:
+        for k, c in enumerate(CONDS):
+            for seed in (0, 1):
+                rel = f"trajectories/m_{c}_04_{seed}.txt"
+                write_kitti(out / rel, perturbed(gt, k + seed))
+                st.add(make_record("m", c, "04", seed, root=str(root), kitti=rel))
+        st.add(make_record("m", "blur", "04", 0, root=str(root), failed="tracking lost at frame 7"))
+        for lv in range(1, 6):
+            for c in ("blur", "imu_noise"):
+                st.add(make_record("m", c, "04", 0, severity=lv, root=str(root)))
+    return out, gt
+
+
+def test_fig4_and_severity(tmp_path):
+    from viobench.plots import fig4, save_figure, severity_curves
+    from viobench.tables import aggregate, records_frame
+
+    recs = grid_records() + [make_record("ukf-vio", c, s, 0, severity=lv) for c in ("blur", "imu_noise")
+                             for s in SEQUENCES for lv in range(1, 6)]
+    cells = aggregate(records_frame(recs))
+    w, h = check_written(save_figure(fig4(cells, "ukf-vio"), tmp_path / "fig4"), min_kb=20)
+    assert (w, h) == (int(9.6 * 110), int(7.8 * 110))
+    check_written(save_figure(fig4(cells, "stereo-vo", ["ate_trans_m"]), tmp_path / "fig4_one"))
+    assert "failed" in (tmp_path / "fig4.svg").read_text()  # the failed cell is marked, not dropped
+    fig = severity_curves(cells, "ukf-vio", ["ate_trans_m", "rpe_rot_deg"])
+    check_written(save_figure(fig, tmp_path / "sev"))
+    assert severity_curves(cells, "stereo-vo") is None  # no severity levels stored
+
+
+def test_trajectories_and_error_over_distance(traj_store, tmp_path):
+    from viobench.plots import error_over_distance, load_estimates, save_figure, trajectory_overlay
+    from viobench.store import ResultStore
+    from viobench.tables import records_frame
+
+    out, gt = traj_store
+    with ResultStore(out) as st:
+        df = records_frame(st.records())
+    G, est, notes = load_estimates(df, out, "m", "04")
+    assert np.allclose(G, gt) and list(est) == list(CONDS)
+    assert any("blur" in n and "tracking lost" in n for n in notes)
+    # aligned (se3): the clean estimate's seed-0 trajectory is a rotated, scaled copy -> small residual only
+    assert np.linalg.norm(est["none"][:, :3, 3] - gt[:, :3, 3], axis=1).max() < 1e-3
+    assert np.linalg.norm(est["all"][:, :3, 3] - gt[:, :3, 3], axis=1).max() > 0.5
+    w, h = check_written(save_figure(trajectory_overlay(G, est, "04", notes), tmp_path / "traj"))
+    assert (w, h) == (770, 704)
+    check_written(save_figure(error_over_distance(G, est, "04", notes), tmp_path / "err"))
+
+
+def test_report_writes_every_plot(traj_store):
+    from viobench.report import write_report
+
+    out, _ = traj_store
+    rep = write_report(out, formats=["md"])
+    names = {p.name for p in rep.files}
+    for stem in ("fig4_m_embedded-rendered_se3", "severity_m_embedded-rendered_se3",
+                 "trajectories_m_04_embedded-rendered_se3", "error_distance_m_04_embedded-rendered_se3"):
+        assert {f"{stem}.png", f"{stem}.svg"} <= names
+    for p in rep.files:
+        assert p.is_file() and p.stat().st_size > 0
+
+
+def test_missing_ground_truth_is_a_message(tmp_path):
+    from viobench.report import write_report
+
+    with ResultStore(tmp_path) as st:
+        for c in ("none", "blur"):
+            st.add(make_record("m", c, "04", 0, root=str(tmp_path / "nowhere"), kitti="trajectories/x.txt"))
+    rep = write_report(tmp_path, formats=["md"])
+    assert any("no trajectory plots" in m for m in rep.messages)
+    assert any(p.name.startswith("fig4_") for p in rep.files)
+
+
+def test_ground_truth_of_the_embedded_dataset(tmp_path):
+    from viobench.data.odometry import read_poses
+    from viobench.plots import ground_truth
+
+    gt = ground_truth(None, "embedded-rendered", "04")  # records of the embedded cache carry no root
+    assert np.allclose(gt, read_poses(DATA / "kitti_04/poses/04.txt"), atol=1e-5)
+    with pytest.raises(ValueError, match="names no data root"):
+        ground_truth(None, "kitti", "04")
+    with pytest.raises(ValueError, match="no ground truth"):
+        ground_truth(str(tmp_path), "kitti", "04")

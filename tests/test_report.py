@@ -1,0 +1,300 @@
+"""Report tables from a store of synthetic records: every number is checked against the stored values."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import statistics
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from viobench.results import METRIC_KEYS, ResultRecord
+from viobench.store import ResultStore
+
+MODELS = ("imu-only", "stereo-vo", "ukf-vio")
+CONDITIONS = ("none", "occlusion", "blur", "frame_omission", "imu_noise", "imu_dropout", "all")
+SEQUENCES = ("04", "07", "10")
+SEEDS = (0, 1)
+HEAD = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")
+FAILED = ("ukf-vio", "blur", "07", 1)  # the one failed run
+REASON = "filter diverged at frame 120 (covariance not positive definite)"
+
+
+def value(model, corruption, sequence, seed, metric, severity=None):
+    """A known, distinct metric value for every run."""
+    base = {"imu-only": 5.0, "stereo-vo": 1.0, "ukf-vio": 0.5}.get(model, 2.0)
+    scale = {"ate_trans_m": 1.0, "ate_rot_deg": 0.7, "rpe_trans_m": 0.01, "rpe_rot_deg": 0.003}.get(metric, 0.1)
+    c = CONDITIONS.index(corruption) if corruption in CONDITIONS else 3
+    lv = 0 if severity in (None, "paper") else int(severity)
+    q = SEQUENCES.index(sequence)
+    return base * scale * ((1 + 0.1 * c + 0.07 * lv) * (1 + 0.2 * q) * (1 + 0.03 * seed) + 0.013 * c * q + 0.011 * seed)
+
+
+def make_record(model, corruption, sequence, seed, *, severity=None, dataset="embedded-rendered", alignment="se3",
+                failed=None, root="/nonexistent", frames=(0, 271), kitti=None, metrics=None) -> ResultRecord:
+    key = f"{model}|{corruption}|{severity}|{sequence}|{seed}|{dataset}|{alignment}"
+    h = hashlib.sha256(key.encode()).hexdigest()
+    if failed is None:
+        vals = {k: value(model, corruption, sequence, seed, k, severity) for k in METRIC_KEYS}
+        vals.update(metrics or {})
+        m = {**vals, "alignment": alignment, "averaging": "per sequence", "units": {}, "detail": {}}
+        status = {"state": "ok", "reason": None, "frame": None, "error_type": None}
+    else:
+        m = None
+        status = {"state": "failed", "reason": failed, "frame": 120, "error_type": "LinAlgError"}
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "-", f"{model}_{corruption}_{severity}_{sequence}_{seed}_{h[:10]}")
+    return ResultRecord(
+        cell_hash=h, cell_id=stem, cell={"key": key},
+        model={"name": model, "config": {}, "config_hash": "0" * 64, "requires": [], "source": "test"},
+        corruption={"spec": corruption, "severity": severity, "params": {}, "seed": seed, "applied": None},
+        dataset={"source": dataset, "sequence": sequence, "checksum": "x", "root": root, "frames": list(frames),
+                 "n_frames": frames[1] - frames[0]},
+        env={"stereo": True, "image_size": None, "imu_window": 11}, metrics=m, alignment=alignment,
+        timing={"ms_per_frame": 1.0, "env_ms_per_frame": 1.0, "wall_s": 1.0, "peak_mem_mb": 1.0},
+        status=status, versions={"viobench": "0", "git_commit": "unknown", "python": "3", "numpy": "1"},
+        files={"kitti": kitti, "tum": None, "plot": None})
+
+
+def grid_records():
+    recs = []
+    for model in MODELS:
+        for corr in CONDITIONS:
+            for seq in SEQUENCES:
+                for seed in SEEDS:
+                    bad = (model, corr, seq, seed) == FAILED
+                    recs.append(make_record(model, corr, seq, seed, failed=REASON if bad else None))
+    return recs
+
+
+@pytest.fixture(scope="module")
+def store_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("store")
+    with ResultStore(out) as st:
+        for r in grid_records():
+            st.add(r)
+        # a second dataset source and a second alignment: must never share a table with the first
+        for seq in SEQUENCES:
+            st.add(make_record("stereo-vo", "none", seq, 0, dataset="kitti", metrics={"ate_trans_m": 99.0}))
+            st.add(make_record("stereo-vo", "none", seq, 0, alignment="sim3", metrics={"ate_trans_m": 77.0}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def report(store_out):
+    from viobench.report import write_report
+
+    return write_report(store_out, plots=False)
+
+
+def md_table(text: str, title_part: str) -> tuple[list[str], dict[str, list[str]], str]:
+    """(header, {row label: cells}, the whole section) of the Markdown table whose title contains title_part."""
+    sections = re.split(r"(?m)^### ", text)
+    sec = next(s for s in sections if s.splitlines() and title_part in s.splitlines()[0])
+    lines = [ln for ln in sec.splitlines() if ln.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {}
+    for ln in lines[2:]:
+        cells = [c.strip() for c in ln.strip().strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return header, rows, sec
+
+
+def parse_cell(text: str) -> tuple[float, float | None]:
+    parts = text.split("±")
+    return float(parts[0]), (float(parts[1]) if len(parts) > 1 else None)
+
+
+def close(a, b, rel=6e-4):
+    return a == pytest.approx(b, rel=rel, abs=1e-12)
+
+
+def seed_stats(model, corr, seq, metric):
+    v = [value(model, corr, seq, s, metric) for s in SEEDS]
+    return statistics.mean(v), statistics.stdev(v)
+
+
+def seq_mean_stats(model, corr, metric):
+    per_seed = [statistics.mean(value(model, corr, q, s, metric) for q in SEQUENCES) for s in SEEDS]
+    return statistics.mean(per_seed), statistics.stdev(per_seed)
+
+
+def test_methods_table_numbers(report, store_out):
+    md = (store_out / "report/tables/methods_embedded-rendered_se3.md").read_text()
+    header, rows, sec = md_table(md, "Methods")
+    assert header[0] == "Model" and header[1] == "04 ATE-trans (m)" and "mean RPE-rot (deg)" in header
+    assert set(rows) == set(MODELS)
+    assert "Measured on embedded-rendered" in sec and "se3 alignment" in sec
+    for model in MODELS:
+        cells = rows[model]
+        for i, seq in enumerate([*SEQUENCES, "mean"]):
+            for j, m in enumerate(HEAD):
+                mean, std = parse_cell(cells[4 * i + j])
+                em, es = seed_stats(model, "none", seq, m) if seq != "mean" else seq_mean_stats(model, "none", m)
+                assert close(mean, em) and close(std, es, rel=6e-3), (model, seq, m)
+
+
+def test_degradation_tables_numbers_and_relative(report, store_out):
+    for model in MODELS:
+        md = (store_out / f"report/tables/degradation_{model}_embedded-rendered_se3.md").read_text()
+        header, rows, _ = md_table(md, f"Degradation of {model}")
+        assert list(rows) == list(CONDITIONS)  # clean first, then the paper's order
+        _, rel, _ = md_table(md, "relative degradation")
+        assert list(rel) == list(CONDITIONS[1:])
+        for corr in CONDITIONS:
+            for i, seq in enumerate([*SEQUENCES, "mean"]):
+                for j, m in enumerate(HEAD):
+                    cell = rows[corr][4 * i + j]
+                    failed = (model, corr) == FAILED[:2] and seq in (FAILED[2], "mean")
+                    if failed:
+                        assert cell.startswith("failed") and "±" not in cell
+                        continue
+                    mean, std = parse_cell(cell)
+                    em, es = seed_stats(model, corr, seq, m) if seq != "mean" else seq_mean_stats(model, corr, m)
+                    assert close(mean, em) and close(std, es, rel=6e-3)
+                    if corr == "none":
+                        continue
+                    c0 = seed_stats(model, "none", seq, m)[0] if seq != "mean" else seq_mean_stats(model, "none", m)[0]
+                    r = rel[corr][4 * i + j]
+                    assert r.endswith("%")
+                    assert float(r.rstrip(" %")) == pytest.approx(100 * (em - c0) / c0, abs=0.006)
+
+
+def test_failed_cell_and_footnote(report, store_out):
+    md = (store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.md").read_text()
+    _, rows, sec = md_table(md, "Degradation of ukf-vio")
+    blur = rows["blur"]
+    assert all(c.startswith("failed [1]") for c in blur[4:8])  # sequence 07, every metric
+    assert all(c.startswith("failed") for c in blur[12:16])  # the mean over sequences cannot be a number
+    assert not blur[0].startswith("failed")  # sequence 04 is fine
+    assert f"[1] ukf-vio, blur, sequence 07: seed 1: {REASON}" in sec
+    _, rel, relsec = md_table(md, "relative degradation")
+    assert rel["blur"][4].startswith("failed") and REASON in relsec
+    csv = pd.read_csv(store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.csv", dtype={"sequence": str})
+    row = csv[(csv["condition"] == "blur") & (csv["sequence"] == "07")].iloc[0]
+    assert row["status"] == "failed" and REASON in row["reason"] and pd.isna(row["ate_trans_m"])
+    assert pd.isna(row["rel_ate_trans_m"])
+
+
+def test_csv_numbers(report, store_out):
+    csv = pd.read_csv(store_out / "report/tables/degradation_stereo-vo_embedded-rendered_se3.csv",
+                      dtype={"sequence": str})
+    assert len(csv) == len(CONDITIONS) * (len(SEQUENCES) + 1)
+    assert set(csv["status"]) == {"ok"} and set(csv["n_seeds"]) == {2}
+    for r in csv.itertuples(index=False):
+        for m in HEAD:
+            em, es = (seed_stats("stereo-vo", r.condition, r.sequence, m) if r.sequence != "mean"
+                      else seq_mean_stats("stereo-vo", r.condition, m))
+            assert getattr(r, m) == pytest.approx(em, rel=1e-9)
+            assert getattr(r, f"{m}_std") == pytest.approx(es, rel=1e-8)
+            c0 = (seed_stats("stereo-vo", "none", r.sequence, m)[0] if r.sequence != "mean"
+                  else seq_mean_stats("stereo-vo", "none", m)[0])
+            assert getattr(r, f"rel_{m}") == pytest.approx((em - c0) / c0, rel=1e-9, abs=1e-12)
+    m = pd.read_csv(store_out / "report/tables/methods_embedded-rendered_se3.csv", dtype={"sequence": str})
+    assert set(m["model"]) == set(MODELS) and set(m["dataset"]) == {"embedded-rendered"}
+
+
+def test_datasets_and_alignments_never_mixed(report, store_out):
+    tables = {p.name for p in (store_out / "report/tables").iterdir()}
+    assert {"methods_kitti_se3.md", "methods_embedded-rendered_sim3.md", "methods_embedded-rendered_se3.md"} <= tables
+    kitti = (store_out / "report/tables/methods_kitti_se3.md").read_text()
+    _, rows, sec = md_table(kitti, "Methods")
+    assert list(rows) == ["stereo-vo"] and rows["stereo-vo"][0] == "99.0000"  # one seed: no ±
+    assert "Measured on kitti" in sec and "embedded" not in sec
+    sim3 = (store_out / "report/tables/methods_embedded-rendered_sim3.csv").read_text()
+    assert "77" in sim3 and "99" not in sim3
+    main = (store_out / "report/tables/methods_embedded-rendered_se3.md").read_text()
+    assert "99.0000" not in main and "77.0000" not in main
+
+
+def test_ablation_message_until_variants_exist(report, store_out):
+    assert any("no ablation variant is stored yet" in m for m in report.messages)
+    assert "no ablation variant is stored yet" in report.markdown()
+    assert not any(p.name.startswith("ablation") for p in (store_out / "report/tables").iterdir())
+
+
+def test_ablation_table_with_variants():
+    from viobench.report import build_tables
+    from viobench.tables import to_markdown
+
+    recs = [make_record(v, "none", s, 0) for v in ("proposed", "proposed-vision-only") for s in SEQUENCES]
+    recs += [make_record("stereo-vo", "none", s, 0) for s in SEQUENCES]
+    tables, messages = build_tables(recs)
+    abl = next(t for t in tables if t.name.startswith("ablation"))
+    _, rows, _ = md_table(to_markdown(abl), "Ablation")
+    assert list(rows) == ["proposed-vision-only", "proposed"]
+    methods = next(t for t in tables if t.name.startswith("methods"))
+    assert [r[0] for r in methods.rows] == ["proposed", "stereo-vo"]  # variants stay out of Table 1
+    assert not any("ablation" in m.lower() for m in messages)
+
+
+def test_tex_is_well_formed(report, store_out):
+    for p in (store_out / "report/tables").glob("*.tex"):
+        tex = p.read_text()
+        depth = 0
+        for ch in re.sub(r"\\[{}%&_#$]", "", tex):
+            depth += {"{": 1, "}": -1}.get(ch, 0)
+            assert depth >= 0, p
+        assert depth == 0, p
+        assert tex.count(r"\begin{tabular}") == tex.count(r"\end{tabular}") >= 1
+        assert tex.count(r"\begin{table*}") == tex.count(r"\end{table*}")
+        for line in tex.splitlines():
+            if line.endswith(r"\\") and not line.startswith(r"\multirow") and "&" in line:
+                assert len(re.findall(r"(?<!\\)&", line)) == 4 * 4, (p, line)  # 3 sequences + mean, 4 metrics
+    tex = (store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.tex").read_text()
+    assert "failed$^{1}$" in tex and r"imu\_dropout" in tex and r"$\pm$" in tex
+
+
+def test_stdout_and_cli(store_out, capsys):
+    import argparse
+
+    from viobench.cli_report import add_parser
+
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers(dest="command"))
+    args = ap.parse_args(["report", "--out", str(store_out), "--format", "md,csv", "--model", "ukf-vio",
+                          "--no-plots"])
+    assert args.func(args) == 0
+    text = capsys.readouterr().out
+    assert "### Methods on the clean run" in text and "Degradation of ukf-vio" in text
+    assert "Degradation of stereo-vo" not in text
+    files = {p.suffix for p in (store_out / "report/tables").iterdir()}
+    assert files == {".md", ".csv"}  # the report folder was replaced whole: no stale .tex
+    assert not list(store_out.glob(".report*"))
+    with pytest.raises(ValueError, match="unknown"):
+        ap.parse_args(["report", "--out", str(store_out), "--format", "html"]).func(
+            ap.parse_args(["report", "--out", str(store_out), "--format", "html"]))
+    with pytest.raises(ValueError, match="no records of model"):
+        from viobench.report import write_report
+        write_report(store_out, model="nope", plots=False)
+
+
+def test_missing_cells_and_single_seed():
+    from viobench.report import build_tables
+    from viobench.tables import to_markdown
+
+    recs = [make_record("m", c, s, 0) for c in ("none", "blur") for s in ("04", "07")]
+    recs.append(make_record("m", "none", "10", 0))  # blur on 10 not run
+    tables, _ = build_tables(recs)
+    deg = next(t for t in tables if t.name.startswith("degradation"))
+    _, rows, _ = md_table(to_markdown(deg), "Degradation of m")
+    assert rows["blur"][8] == "-" and rows["blur"][12] == "-"  # not run, and so no mean
+    assert "±" not in rows["none"][0] and close(float(rows["none"][0]), value("m", "none", "04", 0, "ate_trans_m"))
+
+
+def test_no_store(tmp_path):
+    from viobench.report import write_report
+
+    with pytest.raises(ValueError, match="no results store"):
+        write_report(tmp_path / "empty")
+    ResultStore(tmp_path / "fresh").close()
+    rep = write_report(tmp_path / "fresh")
+    assert rep.tables == [] and "No records" in rep.markdown()
+
+
+def test_numbers_stay_numbers():
+    from viobench.tables import fmt_num, fmt_rel
+
+    assert fmt_num(0.0046123) == "0.004612" and fmt_num(10.39704) == "10.3970" and fmt_num(np.nan) == "-"
+    assert fmt_rel(0.25) == "+25.00 %" and fmt_rel(-0.001) == "-0.10 %"
