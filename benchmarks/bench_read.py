@@ -17,7 +17,6 @@ from _common import machine, one_core  # noqa: E402
 one_core()
 
 import cv2  # noqa: E402
-import numpy as np  # noqa: E402
 
 from viobench.data import cache, open_sequence  # noqa: E402
 

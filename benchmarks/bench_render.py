@@ -27,7 +27,7 @@ from _common import machine  # noqa: E402
 
 from viobench.data.render import Renderer  # noqa: E402
 from viobench.data.world import build_world  # noqa: E402
-from viobench.geometry import kitti_rows_to_poses, make_pose  # noqa: E402
+from viobench.geometry import make_pose  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 K04 = np.array([[707.0912, 0, 601.8873], [0, 707.0912, 183.1104], [0, 0, 1.0]])

@@ -76,7 +76,7 @@ def test_fig4_and_severity(tmp_path):
     from viobench.tables import aggregate, records_frame
 
     recs = grid_records() + [make_record("ukf-vio", c, s, 0, severity=lv) for c in ("blur", "imu_noise")
-                             for s in SEQUENCES for lv in range(1, 6)]
+                             for s in SEQUENCES for lv in (1, 2, 4, 5)]  # level 3: the paper's runs
     cells = aggregate(records_frame(recs))
     w, h = check_written(save_figure(fig4(cells, "ukf-vio"), tmp_path / "fig4"), min_kb=20)
     assert (w, h) == (int(9.6 * 110), int(7.8 * 110))

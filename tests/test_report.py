@@ -171,7 +171,8 @@ def test_failed_cell_and_footnote(report, store_out):
     assert f"[1] ukf-vio, blur, sequence 07: seed 1: {REASON}" in sec
     _, rel, relsec = md_table(md, "relative degradation")
     assert rel["blur"][4].startswith("failed") and REASON in relsec
-    csv = pd.read_csv(store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.csv", dtype={"sequence": str})
+    csv = pd.read_csv(store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.csv",
+                      dtype={"sequence": str})
     row = csv[(csv["condition"] == "blur") & (csv["sequence"] == "07")].iloc[0]
     assert row["status"] == "failed" and REASON in row["reason"] and pd.isna(row["ate_trans_m"])
     assert pd.isna(row["rel_ate_trans_m"])
@@ -298,3 +299,20 @@ def test_numbers_stay_numbers():
 
     assert fmt_num(0.0046123) == "0.004612" and fmt_num(10.39704) == "10.3970" and fmt_num(np.nan) == "-"
     assert fmt_rel(0.25) == "+25.00 %" and fmt_rel(-0.001) == "-0.10 %"
+
+
+def test_frame_slices_get_their_own_tables():
+    """A run on frames 0:60 is a different cell from the whole sequence: it never averages with it."""
+    from viobench.report import build_tables
+
+    whole = make_record("m", "none", "04", 0)
+    part = make_record("m", "none", "04", 0, frames=(0, 60), metrics={"ate_trans_m": 123.0})
+    part.cell = {"key": "slice", "frames": [0, 60]}
+    part.cell_hash = hashlib.sha256(b"slice").hexdigest()
+    tables, _ = build_tables([whole, part])
+    methods = [t for t in tables if t.name.startswith("methods")]
+    assert len(methods) == 2
+    from viobench.tables import to_markdown
+
+    texts = {("frames 0:60" in to_markdown(t)): to_markdown(t) for t in methods}
+    assert "123" in texts[True] and "123" not in texts[False]

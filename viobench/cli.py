@@ -103,7 +103,7 @@ def _data_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run")
+PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -109,15 +109,33 @@ def fig4(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE, tit
 
 
 # ------------------------------------------------------------------ severity
+def paper_level(corruption: str) -> int | None:
+    """The severity level that is the paper's setting of a registered corruption (None if unknown)."""
+    try:
+        from viobench.corruptions import get_corruption
+
+        return int(get_corruption(corruption).paper_level)
+    except (KeyError, ValueError, TypeError, ImportError):
+        return None
+
+
 def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE,
                     title: str | None = None) -> Figure | None:
-    """Metric (mean over the sequences where every level ran) vs severity, per corruption; None if no levels."""
+    """Metric (mean over the sequences where every level ran) vs severity, per corruption; None if no levels.
+    A run at the paper's setting (severity None / "paper") counts as the corruption's paper level."""
     metrics = list(metrics)
     c = cells[cells["model"] == model]
     lv = c[c["severity"].astype(str).str.isdigit()].copy()
     if lv.empty:
         return None
     lv["level"] = lv["severity"].astype(int)
+    # the paper's setting is a level of the ladder (3 for the built-ins); the runner stores it once, unlevelled
+    paper = c[(c["severity"] == "paper") & c["corruption"].isin(set(lv["corruption"]))].copy()
+    paper["level"] = [paper_level(x) for x in paper["corruption"]]
+    paper = paper[paper["level"].notna()]
+    have = set(zip(lv["corruption"], lv["level"]))
+    paper = paper[[(x, lv_) not in have for x, lv_ in zip(paper["corruption"], paper["level"])]]
+    lv = pd.concat([lv, paper.astype({"level": int})], ignore_index=True)
     nr, nc = _grid(len(metrics))
     fig = _figure(4.6 * nc + 0.4, 3.4 * nr + 0.6)
     axes = np.atleast_1d(fig.subplots(nr, nc)).ravel()
@@ -268,7 +286,7 @@ def load_estimates(df: pd.DataFrame, out: str | Path, model: str, sequence: str,
             continue
         root = r["root"] if isinstance(r["root"], str) else None
         if root not in gt_all:
-            gt_all[root] = ground_truth(root, str(r["dataset"]), sequence)
+            gt_all[root] = ground_truth(root, str(r["source"]), sequence)
         start = int(r["frame_start"]) if pd.notna(r["frame_start"]) else 0
         G = gt_all[root][start:start + len(P)]
         if len(G) != len(P) or (gt is not None and len(G) != len(gt)):

@@ -166,6 +166,24 @@ class _Builder:
         return t
 
 
+def _level_rows(model: str, conds: list[str], levels: list[str]) -> list[tuple[str, str, str]]:
+    """Rows of a severity table: the clean run, then each corruption's levels, its paper-setting run (stored
+    without a level) shown at the paper's level."""
+    from viobench.plots import paper_level
+
+    rows = [(CLEAN, model, CLEAN)] if CLEAN in conds else []
+    by: dict[str, list[tuple[int, str, str]]] = {}
+    for c in levels:
+        base, _, lv = c.partition("@")
+        by.setdefault(base, []).append((int(lv) if lv.isdigit() else 99, c, c))
+    for base, items in by.items():
+        pl = paper_level(base)
+        if base in conds and pl is not None and all(i[0] != pl for i in items):
+            items.append((pl, f"{base}@{pl} (paper)", base))
+        rows += [(label, model, cond) for _, label, cond in sorted(items)]
+    return rows
+
+
 def _groups(df: pd.DataFrame):
     for (ds, al), g in df.groupby(["dataset", "alignment"], sort=True):
         yield str(ds), str(al), g
@@ -206,7 +224,7 @@ def build_tables(records: Iterable[Any], model: str | None = None,
                 tables.append(b.table(_slug("degradation", m, *suffix), f"Degradation of {m} ({where})",
                                       "Degradation", [(c, m, c) for c in paper], ds, al, relative=True))
             if levels:
-                rows = [(c, m, c) for c in ([CLEAN] if CLEAN in conds else []) + levels]
+                rows = _level_rows(m, conds, levels)
                 tables.append(b.table(_slug("severity", m, *suffix), f"Severity levels of {m} ({where})",
                                       "Degradation@level", rows, ds, al, relative=True))
         variants = [v for v in ABLATION if v in models]
@@ -273,20 +291,23 @@ def write_report(out: str | Path, formats: Iterable[str] = FORMATS, model: str |
     final = out / REPORT_DIR
     tmp = out / f".{REPORT_DIR}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "tables").mkdir(parents=True)
-    writers = {"md": to_markdown, "csv": to_csv, "tex": to_tex}
-    names = []
-    for t in tables:
-        for f in formats:
-            p = tmp / "tables" / f"{t.name}.{f}"
-            p.write_text(writers[f](t), encoding="utf-8")
-            names.append(p.relative_to(tmp))
-    if plots:
-        from viobench import plots as P
+    try:
+        (tmp / "tables").mkdir(parents=True)
+        writers = {"md": to_markdown, "csv": to_csv, "tex": to_tex}
+        names = []
+        for t in tables:
+            for f in formats:
+                p = tmp / "tables" / f"{t.name}.{f}"
+                p.write_text(writers[f](t), encoding="utf-8")
+                names.append(p.relative_to(tmp))
+        if plots:
+            from viobench import plots as P
 
-        pm = list(metrics)
-        names += [p.relative_to(tmp) for p in P.report_plots(records, out, tmp / "plots", pm, model, messages)]
-    (tmp / "README.md").write_text("# viobench report\n\n" + rep.markdown(), encoding="utf-8")
-    _swap_in(tmp, final)
+            pm = list(metrics)
+            names += [p.relative_to(tmp) for p in P.report_plots(records, out, tmp / "plots", pm, model, messages)]
+        (tmp / "README.md").write_text("# viobench report\n\n" + rep.markdown(), encoding="utf-8")
+        _swap_in(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     rep.files = [final / n for n in names] + [final / "README.md"]
     return rep

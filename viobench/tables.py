@@ -50,6 +50,14 @@ def condition_label(corruption: str, severity: Any) -> str:
     return corruption if sev in ("", "paper") else f"{corruption}@{sev}"
 
 
+def dataset_label(record: Any) -> str:
+    """The dataset source, plus the frame slice for runs on part of a sequence (`--frames`): a table
+    never averages a slice with whole sequences or with another slice."""
+    source = record.dataset.get("source") or "unknown"
+    frames = (record.cell or {}).get("frames")
+    return source if not frames else f"{source}, frames {frames[0]}:{frames[1]}"
+
+
 def records_frame(records: Iterable[Any]) -> pd.DataFrame:
     """One row per ResultRecord: grid coordinates, dataset source, alignment, status, metrics and files."""
     from viobench.results import METRIC_KEYS
@@ -58,7 +66,7 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
     for r in records:
         corr = r.corruption["spec"]
         frames = r.dataset.get("frames") or [None, None]
-        row = {"dataset": r.dataset.get("source") or "unknown", "alignment": r.alignment,
+        row = {"dataset": dataset_label(r), "source": r.dataset.get("source") or "unknown", "alignment": r.alignment,
                "model": r.model["name"], "corruption": corr,
                "severity": severity_label(corr, r.corruption.get("severity")),
                "condition": condition_label(corr, r.corruption.get("severity")),
@@ -71,7 +79,8 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
             v = r.metric(k) if r.ok else None
             row[k] = np.nan if v is None else float(v)
         rows.append(row)
-    cols = ["dataset", "alignment", "model", "corruption", "severity", "condition", "sequence", "seed", "status",
+    cols = ["dataset", "source", "alignment", "model", "corruption", "severity", "condition", "sequence", "seed",
+            "status",
             "reason", "cell_id", "root", "frame_start", "n_frames", "kitti_file", "tum_file", *METRIC_KEYS]
     return pd.DataFrame(rows, columns=cols)
 

@@ -9,6 +9,7 @@ Every file is written to a temporary name and renamed; an interrupted prepare re
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -225,7 +226,6 @@ def _render_chunk(root: str, name: str, k0: int, k1: int) -> tuple[int, int]:
 def prepare_sequence(name: str, root: Path | None = None, jobs: int = 0, progress: bool = True,
                      force: bool = False) -> PrepareResult:
     """Render one embedded sequence into `root` (default: the user cache); resumes after interruption."""
-    from tqdm import tqdm
 
     root = Path(root) if root is not None else default_root()
     info = embedded.info(name)
@@ -234,9 +234,36 @@ def prepare_sequence(name: str, root: Path | None = None, jobs: int = 0, progres
                              "or IMU for it here, so it cannot be rendered (poses and times are shipped)")
     if not force and is_prepared(root, name):
         return PrepareResult(name, root, "already prepared", frames=info.frames)
-    t0 = time.perf_counter()
     seq_dir = root / "sequences" / name
     seq_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(seq_dir / ".prepare.lock"):  # another process may be preparing the same sequence
+        if not force and is_prepared(root, name):
+            return PrepareResult(name, root, "already prepared", frames=info.frames)
+        return _prepare_locked(name, root, info, jobs, progress, force)
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: Path):
+    """An exclusive advisory lock (fcntl) held for the block; a no-op where fcntl does not exist."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: concurrent prepares of one sequence are the user's to avoid
+        yield
+        return
+    with open(lock_path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _prepare_locked(name: str, root: Path, info: embedded.EmbeddedInfo, jobs: int, progress: bool,
+                    force: bool) -> PrepareResult:
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    seq_dir = root / "sequences" / name
     marker = seq_dir / ".prepare.json"
     state = {"format": FORMAT_VERSION, "renderer": _renderer_version(), "world_seed": WORLD_SEED + int(name)}
     if force or not marker.exists() or json.loads(marker.read_text() or "{}") != state:
