@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import textwrap
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -194,7 +195,7 @@ def trajectory_overlay(gt: np.ndarray, estimates: dict[str, np.ndarray], title: 
         ax.set_xlabel("x (m), not to scale")
     ax.grid(alpha=0.3)
     _legend(ax, notes)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(textwrap.fill(title, 70), fontsize=10)
     return fig
 
 
@@ -222,7 +223,7 @@ def error_over_distance(gt: np.ndarray, estimates: dict[str, np.ndarray], title:
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     _legend(ax, notes)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(textwrap.fill(title, 70), fontsize=10)
     return fig
 
 
