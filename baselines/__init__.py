@@ -1,11 +1,39 @@
-"""viobench.baselines: the classical baselines, registered on import (see docs/BASELINES.md).
+"""viobench.baselines: the built-in models, registered on import (see docs/BASELINES.md, docs/TRAINING.md).
 
+Classical:
 - `stereo-vo`: frame-to-frame stereo visual odometry (LK + stereo triangulation + PnP-RANSAC);
 - `imu-only`:  strapdown IMU integration (velocity from the first stereo pair);
 - `ukf-vio`:   loosely coupled UKF: IMU propagation, stereo-VO relative-pose update (`viobench.ukf`).
+
+Learned (need trained weights: `viobench train --model M`; torch loads only when one is built):
+- `proposed` and its ablation variants `proposed-standard-fusion`, `proposed-adaptive-fusion`,
+  `proposed-uncertainty-loss`, `proposed-vision-only` (`viobench.baselines.proposed`);
+- the peers `deepvo`, `selectfusion-soft`, `selectfusion-hard` (`viobench.baselines.learned_peers`).
 """
 
 from viobench.baselines import imu_only, stereo_vo, ukf_vio  # noqa: F401  (register the models)
+from viobench.baselines import proposed  # noqa: F401  (torch-free: registers proposed and its variants)
 from viobench.baselines.episode import run_episode
+from viobench.registry import register_model
 
 __all__ = ["run_episode"]
+
+_PEERS = {
+    "deepvo": ((), "DeepVO-style CNN + LSTM visual odometry (Wang et al. 2017), scaled down; learned"),
+    "selectfusion-soft": (("imu",), "Selective sensor fusion, soft sigmoid mask + LSTM (Chen et al. 2019); learned"),
+    "selectfusion-hard": (("imu",), "Selective sensor fusion, hard Gumbel mask + LSTM (Chen et al. 2019); learned"),
+}
+
+
+def _peer_factory(name: str):
+    def make(**cfg):
+        from viobench.baselines.learned_peers import PeerVio  # torch loads here, not on import
+
+        return PeerVio(model=name, **cfg)
+
+    make.__name__ = f"make_{name.replace('-', '_')}"
+    return make
+
+
+for _name, (_req, _desc) in _PEERS.items():
+    register_model(_name, requires=_req, description=_desc)(_peer_factory(_name))

@@ -341,11 +341,24 @@ class ProposedNet(nn.Module):
 
     # -- forward ----------------------------------------------------------------------------
     def forward(self, images: torch.Tensor, imu: torch.Tensor | None = None,
-                imu_mask: torch.Tensor | None = None) -> dict:
+                imu_mask: torch.Tensor | None = None, repeat: int = 1) -> dict:
+        """`repeat` > 1 (batched MC dropout): every output row is repeated `repeat` times (rows
+        b * repeat ... b * repeat + repeat - 1 belong to input b). The visual trunk (conv stages + pooling,
+        which hold no dropout) runs once per input and its pooled features are repeated, so in eval mode
+        with dropout on this equals `repeat` independent passes at a fraction of the cost."""
         cfg = self.config
         if images.dim() != 4 or images.shape[1] != 2:
             raise ValueError(f"images must be (B, 2, H, W) (previous frame, current frame), got {tuple(images.shape)}")
-        f_vis = self.visual((images - cfg.image_mean) / cfg.image_std)
+        x = (images - cfg.image_mean) / cfg.image_std
+        if repeat > 1:
+            trunk = self.visual.pool(self.visual.stages(x)).repeat_interleave(repeat, dim=0)
+            f_vis = self.visual.project(trunk)
+            if imu is not None:
+                imu = imu.repeat_interleave(repeat, dim=0)
+            if imu_mask is not None:
+                imu_mask = imu_mask.repeat_interleave(repeat, dim=0)
+        else:
+            f_vis = self.visual(x)
         out: dict = {"f_visual": f_vis, "f_imu": None, "gate": None, "gate_logits": None,
                      "s_imu": None, "s_visual": None, "branches": None}
         if self.imu is None:

@@ -103,7 +103,7 @@ def _data_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report")
+PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report", "viobench.cli_leaderboard")
 
 
 def build_parser() -> argparse.ArgumentParser:

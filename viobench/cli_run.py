@@ -3,12 +3,17 @@
     viobench run --model M[,M2] [--corruption C[,C2...]] [--severity S[,S2]] [--sequences 04,07,10]
                  [--seeds 0,1,2] [--dataset embedded|kitti] [--root R] [--raw-root RAW] [--out DIR]
                  [--jobs N] [--frames START:STOP] [--config KEY=VALUE ...] [--alignment se3]
-                 [--trajectory-plot] [--retry-failed] [--quiet]
+                 [--trajectory-plot] [--retry-failed] [--quiet] [--batch N]
+                 [--executor local|ray] [--ray-address auto|ray://host:port]
     viobench list models | corruptions | sequences [--root R]
 
 `--corruption` takes comma-separated corruption strings, each one cell: `none`, a built-in (`blur`), a
 composition (`occlusion+imu_noise`, `blur@5`) or `all` (every built-in at once). `every` stands for the 7
 conditions none, frame_omission, occlusion, blur, imu_noise, imu_dropout and all.
+
+`--executor ray` runs each cell as a Ray task (a local Ray instance, or the cluster of `--ray-address`;
+Ray is an extra: pip install 'viobench[ray]'); `--batch N` steps up to N cells of a batch-capable model
+together (docs/SCALING.md).
 """
 
 from __future__ import annotations
@@ -40,8 +45,34 @@ def _fmt(v, digits: int = 3) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
+def _executor(args: argparse.Namespace):
+    from viobench.runner import LocalExecutor
+
+    if args.executor == "local":
+        if args.ray_address:
+            raise ValueError("--ray-address needs --executor ray")
+        return LocalExecutor(args.jobs)
+    from viobench.ray_executor import RayExecutor
+
+    return RayExecutor(address=args.ray_address or None,
+                       num_cpus=None if args.ray_address or not args.jobs or args.jobs <= 1 else args.jobs)
+
+
 def _run(args: argparse.Namespace) -> int:
-    from viobench.runner import LocalExecutor, make_cells, run_grid
+    from viobench.runner import make_cells, run_grid
+
+    if args.batch < 1:
+        raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    if args.executor == "ray":
+        from viobench.ray_executor import RayNotInstalled
+
+        try:
+            executor = _executor(args)
+        except RayNotInstalled as e:
+            print(f"viobench: error: {e}", file=sys.stderr)
+            return 2
+    else:
+        executor = _executor(args)
 
     seeds = []
     for s in _csv(args.seeds) or ["0"]:
@@ -55,8 +86,8 @@ def _run(args: argparse.Namespace) -> int:
                        progress=not args.quiet)
     out = Path(args.out)
     print(f"viobench run: {len(cells)} cell(s) -> {out}", file=sys.stderr)
-    summary = run_grid(cells, out, LocalExecutor(args.jobs), progress=not args.quiet, plot=args.trajectory_plot,
-                       retry_failed=args.retry_failed)
+    summary = run_grid(cells, out, executor, progress=not args.quiet, plot=args.trajectory_plot,
+                       retry_failed=args.retry_failed, batch=args.batch)
     for p in summary.problems:
         print(f"warning: {p}", file=sys.stderr)
     if summary.skipped:
@@ -149,6 +180,15 @@ def add_parser(subparsers) -> None:
                    help="also write plots/<cell>.png: top view (x-z) of ground truth vs the estimate")
     p.add_argument("--retry-failed", action="store_true", help="rerun cells whose stored record failed")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: this machine's processes (--jobs); ray: one Ray task per cell, on a local Ray "
+                        "instance or the cluster of --ray-address (pip install 'viobench[ray]')")
+    p.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="with --executor ray: 'auto' (this machine's running cluster) or ray://host:port (Ray "
+                        "Client); default: start a local instance (--jobs N caps it at N CPUs)")
+    p.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="step up to N cells of a batch-capable model together (sequences, seeds, corruptions "
+                        "in one model call; default 1); records equal batch 1")
     p.set_defaults(func=_run)
 
     ls = subparsers.add_parser("list", help="list registered models, corruptions or sequences")

@@ -6,7 +6,19 @@ A model is any object with
     step(observation: dict) -> Estimate | array        # the relative camera-0 pose prev -> this frame
 
 run only through the environment (`viobench.env`). `step` may return an `Estimate` or a bare 6-vector
-(translation [m] then rotation vector [rad]). A third-party package registers models without touching
+(translation [m] then rotation vector [rad]).
+
+Optional, for batched inference (`viobench run --batch N`, `viobench.batching`): a model class that also has
+
+    reset_batch(infos: list[SequenceInfo], seeds: list[int]) -> None      # B episodes at once (slots 0..B-1)
+    step_batch(observations: list[dict | None]) -> list[Estimate | array]  # one frame of every slot
+
+is stepped over several cells (sequences, seeds, corruptions) together. `observations[i]` is None once slot
+i's episode is over (a shorter sequence, or a failed cell): its output is ignored. Slot i's outputs must
+equal what `reset(infos[i], seeds[i])` then `step` would give, so records equal batch size 1.
+
+`register_model(..., resources={"num_cpus": 1, "num_gpus": 0.25})` declares what one cell of the model
+needs from a distributed executor (`viobench.ray_executor`); the default is one CPU. A third-party package registers models without touching
 viobench by declaring an entry point in the group `viobench.models` whose object is either a model class
 or factory (registered under the entry point's name) or a zero-argument function that calls
 `register_model` itself. See docs/ADDING_A_MODEL.md.
@@ -72,6 +84,10 @@ class ModelEntry:
     requires: tuple[str, ...] = ()
     source: str = "viobench"  # "viobench", or the distribution that registered it via an entry point
     defaults: dict[str, Any] = field(default_factory=dict)
+    resources: dict[str, float] | None = None  # per cell, for distributed executors: num_cpus, num_gpus, memory
+
+
+RESOURCE_KEYS = ("num_cpus", "num_gpus", "memory")
 
 
 _REGISTRY: dict[str, ModelEntry] = {}
@@ -80,24 +96,33 @@ _BUILTINS_LOADED = False
 
 
 def register_model(name: str, *, description: str = "", requires: tuple[str, ...] | list[str] = (),
-                   override: bool = False, **defaults: Any) -> Callable:
+                   override: bool = False, resources: dict[str, float] | None = None, **defaults: Any) -> Callable:
     """Decorator registering a model class or factory under `name`.
 
     `requires` lists what the model needs: "imu" and/or "stereo"; the runner refuses clearly when a
-    sequence lacks it. Keyword `defaults` are passed to the factory unless `create_model` overrides them.
+    sequence lacks it. `resources` ({"num_cpus": 1, "num_gpus": 0.25, "memory": bytes}) is what one cell
+    needs from a distributed executor; it is not part of the configuration. Keyword `defaults` are passed to
+    the factory unless `create_model` overrides them.
     """
     bad = [r for r in requires if r not in REQUIREMENTS]
     if bad:
         raise ValueError(f"model {name!r}: unknown requirement(s) {bad}; choose from {list(REQUIREMENTS)}")
     if not name or not isinstance(name, str):
         raise ValueError(f"a model name must be a non-empty string, got {name!r}")
+    if resources is not None:
+        bad = [k for k in resources if k not in RESOURCE_KEYS]
+        if bad or any(not isinstance(v, (int, float)) or v < 0 for v in resources.values()):
+            raise ValueError(f"model {name!r}: resources must map {list(RESOURCE_KEYS)} to non-negative numbers, "
+                             f"got {resources!r}")
+        resources = {k: float(v) for k, v in resources.items()}
 
     def decorate(factory: Callable[..., Model]) -> Callable[..., Model]:
         if name in _REGISTRY and not override and _REGISTRY[name].factory is not factory:
             raise ValueError(f"model {name!r} is already registered (by {_REGISTRY[name].source}); "
                              "pass override=True to replace it")
         doc = description or (inspect.getdoc(factory) or "").split("\n", 1)[0]
-        _REGISTRY[name] = ModelEntry(name, factory, doc, tuple(requires), _current_source, dict(defaults))
+        _REGISTRY[name] = ModelEntry(name, factory, doc, tuple(requires), _current_source, dict(defaults),
+                                     resources)
         return factory
 
     return decorate

@@ -463,6 +463,77 @@ def _plot_png(title: str, gt: np.ndarray | None, est: np.ndarray, est_label: str
     return buf.getvalue()
 
 
+@dataclass(eq=False)
+class CellRun:
+    """One cell in progress (the runner's and `viobench.batching`'s shared state): its record, env, the
+    current observation, the model's `SequenceInfo`, and the counters the timing fields come from."""
+
+    cell: Cell
+    rec: ResultRecord
+    t_wall: float
+    env: Any = None
+    seq: Any = None
+    obs: Any = None
+    info: Any = None
+    mem: "PeakMemory | None" = None
+    n_steps: int = 0
+    model_s: float = 0.0
+    env_s: float = 0.0
+
+    def fail(self, f: "CellFailure") -> None:
+        self.rec.status = {"state": "failed", "reason": f.reason, "frame": f.frame, "error_type": f.error_type}
+
+
+def setup_cell(run: CellRun) -> None:
+    """Open the data, check the model's requirements and the frame range, build and reset the env, and give
+    `run.info`; raises CellFailure (everything but the model: `create_model` is the caller's)."""
+    from viobench.corruptions import describe
+    from viobench.env import make_kitti_env
+    from viobench.registry import get_model_entry, sequence_info
+
+    cell, rec = run.cell, run.rec
+    try:
+        entry = get_model_entry(cell.model)
+        rec.model["requires"] = list(entry.requires)
+        rec.model["source"] = entry.source
+        run.seq = seq = _open_sequence(cell)
+        rec.dataset["source"] = seq.source.kind
+        _check_requirements(entry.requires, seq, cell)
+        start, stop = _frame_range(cell, len(seq))
+        rec.dataset["frames"] = [start, stop]
+        rec.dataset["n_frames"] = stop - start
+        run.env = env = make_kitti_env(seq, corruption=cell.corruption, severity=cell.severity, seed=cell.seed,
+                                       stereo=cell.stereo, image_size=cell.image_size, imu_window=cell.imu_window,
+                                       corruption_params=cell.corruption_params, reveal_ground_truth=False)
+        run.mem = PeakMemory()
+        run.obs, _ = env.reset(seed=cell.seed, options={"start": start, "stop": stop})
+        rec.corruption["applied"] = describe(env)
+        run.info = sequence_info(env)
+    except CellFailure:
+        raise
+    except Exception as e:
+        raise CellFailure(f"setup failed: {_error_text(e)}", None, type(e).__name__) from e
+
+
+def build_model(cell: Cell, model_factory: Callable[[], Any] | None = None):
+    """The cell's model (`create_model` with its configuration); raises CellFailure('setup failed: ...')."""
+    from viobench.registry import create_model
+
+    try:
+        return model_factory() if model_factory is not None else create_model(cell.model, **cell.model_config)
+    except Exception as e:
+        raise CellFailure(f"setup failed: {_error_text(e)}", None, type(e).__name__) from e
+
+
+def check_estimate(est, frame: int) -> None:
+    """CellFailure for a non-finite pose or covariance."""
+    if not np.isfinite(est.pose).all():
+        raise CellFailure(f"non-finite estimate at frame {frame}: {np.array2string(est.pose, precision=4)}",
+                          frame, "NonFiniteEstimate")
+    if est.covariance is not None and not np.isfinite(est.covariance).all():
+        raise CellFailure(f"non-finite covariance at frame {frame}", frame, "NonFiniteEstimate")
+
+
 def run_cell(cell: Cell, out: str | Path | None = None, *, plot: bool = False,
              model_factory: Callable[[], Any] | None = None) -> ResultRecord:
     """Run one cell and return its record; never raises for a model's or the data's failure.
@@ -471,83 +542,65 @@ def run_cell(cell: Cell, out: str | Path | None = None, *, plot: bool = False,
     `.tum.txt`, `plots/<cell_id>.png`); without, they ride along as `record.artifacts` for the caller to
     write (`write_artifacts`). `model_factory` replaces `create_model` (benchmarks).
     """
-    from viobench.corruptions import describe
-    from viobench.env import make_kitti_env
-    from viobench.metrics import evaluate_trajectory
-    from viobench.registry import as_estimate, create_model, get_model_entry, sequence_info
-
-    t_wall = time.perf_counter()
-    rec = _base_record(cell)
-    timing = rec.timing
-    env = None
-    frame: int | None = None
-    n_steps = 0
-    model_s = env_s = 0.0
-    mem = None
-    seq = None
+    run = CellRun(cell, _base_record(cell), time.perf_counter())
     try:
-        try:
-            entry = get_model_entry(cell.model)
-            rec.model["requires"] = list(entry.requires)
-            rec.model["source"] = entry.source
-            seq = _open_sequence(cell)
-            rec.dataset["source"] = seq.source.kind
-            _check_requirements(entry.requires, seq, cell)
-            start, stop = _frame_range(cell, len(seq))
-            rec.dataset["frames"] = [start, stop]
-            rec.dataset["n_frames"] = stop - start
-            env = make_kitti_env(seq, corruption=cell.corruption, severity=cell.severity, seed=cell.seed,
-                                 stereo=cell.stereo, image_size=cell.image_size, imu_window=cell.imu_window,
-                                 corruption_params=cell.corruption_params, reveal_ground_truth=False)
-            mem = PeakMemory()
-            obs, _ = env.reset(seed=cell.seed, options={"start": start, "stop": stop})
-            rec.corruption["applied"] = describe(env)
-            info = sequence_info(env)
-            model = model_factory() if model_factory is not None else create_model(cell.model, **cell.model_config)
-        except CellFailure:
-            raise
-        except Exception as e:
-            raise CellFailure(f"setup failed: {_error_text(e)}", None, type(e).__name__) from e
-        try:
-            t0 = time.perf_counter()
-            model.reset(info, cell.seed)
-            timing["reset_ms"] = (time.perf_counter() - t0) * 1e3
-        except Exception as e:
-            raise CellFailure(f"model.reset raised {_error_text(e)}", None, type(e).__name__) from e
-        perf = time.perf_counter
-        while True:
-            frame = int(obs["index"])
-            try:
-                t0 = perf()
-                out_ = model.step(obs)
-                t1 = perf()
-                model_s += t1 - t0
-                est = as_estimate(out_)
-            except Exception as e:
-                raise CellFailure(f"model.step raised {_error_text(e)} at frame {frame}", frame,
-                                  type(e).__name__) from e
-            if not np.isfinite(est.pose).all():
-                raise CellFailure(f"non-finite estimate at frame {frame}: {np.array2string(est.pose, precision=4)}",
-                                  frame, "NonFiniteEstimate")
-            if est.covariance is not None and not np.isfinite(est.covariance).all():
-                raise CellFailure(f"non-finite covariance at frame {frame}", frame, "NonFiniteEstimate")
-            try:
-                t0 = perf()
-                obs, _, terminated, truncated, _ = env.step(est.as_action())
-                env_s += perf() - t0
-            except Exception as e:
-                raise CellFailure(f"env.step raised {_error_text(e)} at frame {frame}", frame,
-                                  type(e).__name__) from e
-            n_steps += 1
-            if terminated or truncated:
-                break
-        rec.status = {"state": "ok", "reason": None, "frame": None, "error_type": None}
+        setup_cell(run)
+        run_model(run, build_model(cell, model_factory))
     except CellFailure as f:
-        rec.status = {"state": "failed", "reason": f.reason, "frame": f.frame, "error_type": f.error_type}
+        run.fail(f)
+    return finish_cell(run, out, plot=plot)
+
+
+def run_model(run: CellRun, model) -> None:
+    """`model.reset`, then `obs -> model.step -> env.step` until the episode ends; the record's state is
+    "ok" afterwards. Raises CellFailure (naming the frame) for an exception or a non-finite estimate."""
+    from viobench.registry import as_estimate
+
+    cell, env, obs, timing = run.cell, run.env, run.obs, run.rec.timing
+    try:
+        t0 = time.perf_counter()
+        model.reset(run.info, cell.seed)
+        timing["reset_ms"] = (time.perf_counter() - t0) * 1e3
+    except Exception as e:
+        raise CellFailure(f"model.reset raised {_error_text(e)}", None, type(e).__name__) from e
+    perf = time.perf_counter
+    while True:
+        frame = int(obs["index"])
+        try:
+            t0 = perf()
+            out_ = model.step(obs)
+            t1 = perf()
+            run.model_s += t1 - t0
+            est = as_estimate(out_)
+        except Exception as e:
+            raise CellFailure(f"model.step raised {_error_text(e)} at frame {frame}", frame,
+                              type(e).__name__) from e
+        check_estimate(est, frame)
+        try:
+            t0 = perf()
+            obs, _, terminated, truncated, _ = env.step(est.as_action())
+            run.env_s += perf() - t0
+        except Exception as e:
+            raise CellFailure(f"env.step raised {_error_text(e)} at frame {frame}", frame,
+                              type(e).__name__) from e
+        run.n_steps += 1
+        if terminated or truncated:
+            break
+    run.rec.status = {"state": "ok", "reason": None, "frame": None, "error_type": None}
+
+
+def finish_cell(run: CellRun, out: str | Path | None = None, *, plot: bool = False) -> ResultRecord:
+    """After the loop: the timings, the trajectory files (artifacts), the score (ground truth read here) and
+    the plot; closes the env and returns the record."""
+    from viobench.metrics import evaluate_trajectory
+
+    cell, rec, env, seq, n_steps = run.cell, run.rec, run.env, run.seq, run.n_steps
+    timing = rec.timing
     timing["frames"] = n_steps
     if n_steps:
-        timing["ms_per_frame"] = model_s / n_steps * 1e3
-        timing["env_ms_per_frame"] = env_s / n_steps * 1e3
+        timing["ms_per_frame"] = run.model_s / n_steps * 1e3
+        timing["env_ms_per_frame"] = run.env_s / n_steps * 1e3
+    mem = run.mem
     if mem is not None:
         peak = mem.peak_mb()
         timing.update(peak_mem_mb=round(peak, 1), peak_mem_delta_mb=round(max(0.0, peak - mem.start_mb), 1),
@@ -613,7 +666,7 @@ def run_cell(cell: Cell, out: str | Path | None = None, *, plot: bool = False,
             env.close()
         except Exception:
             pass
-    timing["wall_s"] = time.perf_counter() - t_wall
+    timing["wall_s"] = time.perf_counter() - run.t_wall
     if out is not None:
         write_artifacts(out, rec)
     return rec
@@ -641,18 +694,56 @@ def failed_record(cell: Cell, reason: str, error_type: str | None = None) -> Res
     return rec
 
 
+# what differs legitimately between two runs of the same cell: when it ran, how long it took and how much
+# memory it used (timing also names the executor)
+VOLATILE_FIELDS = ("created", "timing")
+
+
+def comparable_record(rec: ResultRecord) -> dict[str, Any]:
+    """A record as plain JSON without `VOLATILE_FIELDS`: what must be equal, bit for bit, between executors
+    (local, Ray) and batch sizes for the same cell on the same code and machine. The trajectory files are
+    compared separately (their bytes)."""
+    d = rec.to_dict()
+    for k in VOLATILE_FIELDS:
+        d.pop(k, None)
+    return d
+
+
 # ===================================================================== executors
 @dataclass(frozen=True)
 class CellTask:
-    """What an executor runs: a cell, and whether to draw its trajectory plot."""
+    """What an executor runs: a cell, and whether to draw its trajectory plot.
+
+    The other kind of task is `viobench.batching.BatchTask` (several cells stepped together through one
+    batch-capable model); both have `cells` and `key`, and `run_task(task)` runs either."""
 
     cell: Cell
     plot: bool = False
+
+    @property
+    def cells(self) -> tuple[Cell, ...]:
+        return (self.cell,)
+
+    @property
+    def key(self) -> str:
+        return self.cell.hash
 
 
 def execute_task(task: CellTask) -> ResultRecord:
     """Run one task in a worker: the record, with its files as artifacts (the worker writes nothing)."""
     return run_cell(task.cell, None, plot=task.plot)
+
+
+def run_task(task) -> list[ResultRecord]:
+    """Run a `CellTask` or a `BatchTask` in a worker: its records (one per cell), with artifacts."""
+    if isinstance(task, CellTask):
+        return [execute_task(task)]
+    return list(task.execute())
+
+
+def task_failed_records(task, reason: str, error_type: str | None = None) -> list[ResultRecord]:
+    """Failed records for every cell of a task that produced none (its worker died)."""
+    return [failed_record(c, reason, error_type) for c in task.cells]
 
 
 def _worker_init() -> None:
@@ -669,9 +760,11 @@ def _worker_init() -> None:
 
 @runtime_checkable
 class Executor(Protocol):
-    """Runs tasks and yields one record per task as they complete (any order). It must turn its own
-    infrastructure failures (a worker that died) into failed records (`failed_record`) rather than raise,
-    and must not write the store: the driver does. `close()` releases workers (also after Ctrl-C)."""
+    """Runs tasks and yields one record per cell as they complete (any order). A task is a `CellTask` or a
+    `viobench.batching.BatchTask` (`task.cells`, `task.key`; `run_task(task)` gives its records). It must turn
+    its own infrastructure failures (a worker that died) into failed records (`task_failed_records`) rather
+    than raise, and must not write the store: the driver does. `close()` releases workers (also after
+    Ctrl-C). Implementations: `LocalExecutor`, `viobench.ray_executor.RayExecutor`."""
 
     def run(self, tasks: Seq[CellTask]) -> Iterator[ResultRecord]: ...
 
@@ -707,29 +800,29 @@ class LocalExecutor:
             return
         if self.jobs == 1 or len(tasks) == 1:
             for t in tasks:
-                yield execute_task(t)
+                yield from run_task(t)
             return
         deaths: dict[str, int] = {}
         pending, isolated = list(tasks), []
         while pending:
             round_, pending = pending, []
             for t, res in self._round(round_, min(self.jobs, len(round_))):
-                if isinstance(res, ResultRecord):
-                    yield res
+                if res is not None:
+                    yield from res
                     continue
-                h = t.cell.hash
+                h = t.key
                 deaths[h] = deaths.get(h, 0) + 1
                 (isolated if deaths[h] >= self.max_worker_deaths else pending).append(t)
         for t in isolated:  # alone in a pool of one: a death now is this cell's own
             for _, res in self._round([t], 1):
-                yield res if isinstance(res, ResultRecord) else failed_record(
-                    t.cell, f"the worker process running this cell died {deaths[t.cell.hash] + 1} times, the last "
-                            "time alone (killed, out of memory, or the model exited the process)", "WorkerDied")
+                yield from res if res is not None else task_failed_records(
+                    t, f"the worker process running this cell died {deaths[t.key] + 1} times, the last "
+                       "time alone (killed, out of memory, or the model exited the process)", "WorkerDied")
 
-    def _round(self, tasks: list[CellTask], workers: int) -> Iterator[tuple[CellTask, ResultRecord | None]]:
-        """Run tasks in a new pool; yield (task, record), or (task, None) for a task whose worker died."""
+    def _round(self, tasks: list, workers: int) -> Iterator[tuple[Any, list[ResultRecord] | None]]:
+        """Run tasks in a new pool; yield (task, records), or (task, None) for a task whose worker died."""
         self._pool = pool = self._new_pool(workers)
-        futures = {pool.submit(execute_task, t): t for t in tasks}
+        futures = {pool.submit(run_task, t): t for t in tasks}
         broken = False
         not_done = set(futures)
         try:
@@ -743,7 +836,7 @@ class LocalExecutor:
                         broken = True
                         yield t, None
                     except Exception as e:  # e.g. a record that would not unpickle
-                        yield t, failed_record(t.cell, f"executor error: {_error_text(e)}", type(e).__name__)
+                        yield t, task_failed_records(t, f"executor error: {_error_text(e)}", type(e).__name__)
                     else:
                         yield t, rec
         except BaseException:  # Ctrl-C, or the consumer stopped: abandon the cells in flight at once
@@ -786,12 +879,13 @@ class GridSummary:
 
 def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None = None, *, progress: bool = True,
              plot: bool = False, retry_failed: bool = False,
-             on_record: Callable[[ResultRecord], None] | None = None) -> GridSummary:
+             on_record: Callable[[ResultRecord], None] | None = None, batch: int = 1) -> GridSummary:
     """Run every cell not yet stored under `out` (see module docstring); the driver alone writes the store.
 
     A rerun skips stored cells (failed ones too, unless `retry_failed`), so an interrupted grid resumes
     where it stopped. Ctrl-C stops the grid and leaves the store consistent (each record is stored whole or
-    not at all) and re-raises KeyboardInterrupt.
+    not at all) and re-raises KeyboardInterrupt. `batch` > 1 steps up to that many cells of one
+    batch-capable model together (`viobench.batching`); the records are those of batch 1.
     """
     from tqdm import tqdm
 
@@ -812,7 +906,13 @@ def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None =
                    dynamic_ncols=True)
         n_failed = 0
         try:
-            for rec in executor.run([CellTask(c, plot) for c in todo]):
+            if batch > 1:
+                from viobench.batching import make_tasks
+
+                tasks = make_tasks(todo, batch, plot=plot)
+            else:
+                tasks = [CellTask(c, plot) for c in todo]
+            for rec in executor.run(tasks):
                 write_artifacts(out, rec)
                 store.add(rec)
                 records.append(rec)

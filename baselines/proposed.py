@@ -1,0 +1,211 @@
+"""The proposed model as a viobench model: network + MC dropout + the paper's UKF (Algorithm 1).
+
+Registered names (all need trained weights, see docs/TRAINING.md): `proposed` (adaptive fusion, uncertainty
+loss: the full model) and the Table 3 variants `proposed-standard-fusion`, `proposed-adaptive-fusion`,
+`proposed-uncertainty-loss`, `proposed-vision-only`.
+
+Per frame (`ProposedVio.step`):
+
+1. Input. The env gives native-size images; the model resizes them itself to the config's resolution
+   (`viobench.baselines.training.prepare_image`: cv2.INTER_AREA, the same call the training data goes
+   through), so corruptions act on native images as they do for every other model, and no runner setting
+   is needed. The previous valid frame is kept; the pair (previous, current) and the IMU window enter the
+   network.
+2. Network, with MC dropout: `mc_samples` passes (config field, default `ProposedConfig.mc_samples` = 20)
+   batched in one forward pass (`ProposedNet.forward(..., repeat=N)`: BatchNorm in eval mode, dropout on;
+   the conv trunk holds no dropout, so it runs once). For each sample the Euler output is converted to a
+   rotation vector; the fused estimate is the sample mean (translation mean, rotation
+   `viobench.ukf_ops.rotation_mean`), its covariance diag(epistemic variance over the samples + aleatoric
+   exp(s)/3). The inertial branch's auxiliary head (adaptive fusion only) gives the same for the IMU alone.
+3. UKF (`viobench.ukf.UnscentedKalmanFilter`, 6-d state x = the camera-0 relative motion of the current
+   frame interval, translation + rotation vector, rotation handled by `RotationStateOps`):
+   - predict: driven by the inertial branch's estimate u, f(x, u) = u, with process noise Q = its
+     covariance (aleatoric + epistemic) x `q_scale`. Without an inertial estimate (vision-only; the
+     concatenation variants, which have no separate inertial head; a window with no valid IMU sample) the
+     prediction is constant velocity, f(x) = x, with Q = diag(`cv_q_trans`^2 x 3, `cv_q_rot`^2 x 3).
+   - update: measurement g(x) = x against the fused estimate z with measurement noise R = its covariance
+     (aleatoric + epistemic) x `r_scale`.
+   - omitted frames (`image_valid` = 0), and the frame right after one (no valid pair): predict only.
+   The reported estimate is the filter's mean and covariance.
+
+`requires=("imu",)` for the IMU variants; `proposed-vision-only` requires nothing and ignores the IMU.
+This module imports no torch at import time (`viobench.baselines` must stay torch-free); torch loads when a
+model is reset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from viobench.baselines.training import LEARNED_MODELS, find_weights, prepare_image
+from viobench.registry import Estimate, SequenceInfo, register_model
+
+PROPOSED_MODELS = {k: v[1] for k, v in LEARNED_MODELS.items() if v[0] == "proposed"}
+_VAR_FLOOR = (1e-6, 1e-8)  # m^2, rad^2
+
+
+class ProposedVio:
+    """The proposed network + UKF. Config: `model` (registered name), `weights` (path; default the weights
+    lookup), `mc_samples` (None: the trained config's), `q_scale`, `r_scale` (1.0), `cv_q_trans` (0.5 m),
+    `cv_q_rot` (0.02 rad), UKF `alpha` (1e-3), `beta` (2), `gamma` (1), `device` ("cpu"), `threads`
+    (torch threads, None leaves torch's setting)."""
+
+    def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
+                 q_scale: float = 1.0, r_scale: float = 1.0, cv_q_trans: float = 0.5, cv_q_rot: float = 0.02,
+                 alpha: float = 1e-3, beta: float = 2.0, gamma: float = 1.0, device: str = "cpu",
+                 threads: int | None = None):
+        if model not in PROPOSED_MODELS:
+            raise ValueError(f"unknown proposed variant {model!r}; one of {sorted(PROPOSED_MODELS)}")
+        if mc_samples is not None and int(mc_samples) < 1:
+            raise ValueError("mc_samples must be >= 1")
+        self.model_name = model
+        self.weights_path = find_weights(model, weights)  # raises, naming the training command
+        self.mc_samples = None if mc_samples is None else int(mc_samples)
+        self.q_scale, self.r_scale = float(q_scale), float(r_scale)
+        self.cv_q = np.array([float(cv_q_trans) ** 2] * 3 + [float(cv_q_rot) ** 2] * 3)
+        self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
+        self.device, self.threads = device, threads
+        self.net = None
+
+    # ----------------------------------------------------------------- setup
+    def _load(self) -> None:
+        import torch
+
+        from viobench.baselines.training import load_weights
+
+        if self.threads:
+            torch.set_num_threads(int(self.threads))
+        if self.net is None:
+            self.net, self.meta = load_weights(self.weights_path, self.model_name, device=self.device)
+            self.net.eval()
+        self.cfg = self.net.config
+
+    def reset(self, info: SequenceInfo, seed: int) -> None:
+        import torch
+
+        from viobench.ukf import SigmaPoints, UnscentedKalmanFilter
+        from viobench.ukf_ops import RotationStateOps
+
+        self._load()
+        if self.cfg.uses_imu and not info.has_imu:
+            raise ValueError(f"{self.model_name} needs IMU, which sequence {info.name} does not have")
+        self.n = self.mc_samples or int(self.cfg.mc_samples)
+        self.size = (int(self.cfg.image_width), int(self.cfg.image_height))
+        self.gen = torch.Generator(device="cpu").manual_seed(int(seed))
+        torch.manual_seed(int(seed))  # dropout masks: reproducible per episode seed
+        self.ops = RotationStateOps(6, rotvec_blocks=[3])
+        self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
+        P0 = np.diag([1.0] * 3 + [0.01] * 3)
+        self.ukf = UnscentedKalmanFilter(6, 6, self._fx, self._hx, self.points, np.zeros(6), P0, np.diag(self.cv_q),
+                                         np.eye(6) * 1e-2, residual_x=self.ops.residual, mean_x=self.ops.mean,
+                                         add_x=self.ops.add, residual_z=self.ops.residual, mean_z=self.ops.mean)
+        self.prev: np.ndarray | None = None  # the previous frame, resized, or None when it was omitted
+        self.started = False
+        self.n_updates = self.n_predict_only = self.n_cv_predict = 0
+        self.last: dict = {}
+
+    # ----------------------------------------------------------------- UKF models
+    @staticmethod
+    def _fx(x, u):
+        return np.array(x if u is None else u, dtype=float)
+
+    @staticmethod
+    def _hx(x):
+        return np.array(x, dtype=float)
+
+    # ----------------------------------------------------------------- network
+    def _summarise(self, t, r, s_t, s_r) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """N samples of (translation, Euler, s_t, s_r) -> mean pose (6,), variance (6,) = epistemic +
+        aleatoric (floored), and the epistemic part alone (6,)."""
+        from scipy.spatial.transform import Rotation
+
+        from viobench.baselines.proposed_loss import euler_to_rotvec
+        from viobench.ukf_ops import rotation_mean
+
+        rv = euler_to_rotvec(r.double(), self.cfg.euler_seq).cpu().numpy()
+        t = t.double().cpu().numpy()
+        mt = t.mean(0)
+        mr = rotation_mean(rv) if len(rv) > 1 else rv[0]
+        dr = (Rotation.from_rotvec(mr).inv() * Rotation.from_rotvec(rv)).as_rotvec()  # tangent at the mean
+        epi = np.r_[((t - mt) ** 2).mean(0), (dr ** 2).mean(0)] if len(t) > 1 else np.zeros(6)
+        ale = np.r_[[float(np.exp(s_t.double().cpu().numpy()).mean()) / 3.0] * 3,
+                    [float(np.exp(s_r.double().cpu().numpy()).mean()) / 3.0] * 3]
+        var = epi + ale
+        var[:3] = np.maximum(var[:3], _VAR_FLOOR[0])
+        var[3:] = np.maximum(var[3:], _VAR_FLOOR[1])
+        return np.r_[mt, mr], var, epi
+
+    def _network(self, pair: np.ndarray | None, imu: np.ndarray, mask: np.ndarray):
+        """(fused mean, var, epistemic var) or None, the same for the inertial branch or None."""
+        import torch
+
+        net, n = self.net, self.n
+        imu_t = torch.from_numpy(np.asarray(imu, np.float32))[None]
+        mask_t = torch.from_numpy(np.asarray(mask, np.float32))[None]
+        with torch.no_grad():
+            for m in net.modules():  # eval mode, dropout on (MC dropout)
+                if isinstance(m, torch.nn.Dropout):
+                    m.train()
+            try:
+                fused = inertial = None
+                has_imu = self.cfg.uses_imu and float(mask.sum()) > 0
+                if pair is not None:
+                    out = net(torch.from_numpy(pair)[None], imu_t, mask_t, repeat=n)
+                    fused = self._summarise(out["translation"], out["rotation"], out["s_t"], out["s_r"])
+                    if has_imu and out["branches"] is not None:
+                        b = out["branches"]["imu"]
+                        inertial = self._summarise(b["translation"], b["rotation"], b["s_t"], b["s_r"])
+                elif has_imu and net.branch_heads is not None:
+                    f = net.imu(imu_t.repeat_interleave(n, 0), mask_t.repeat_interleave(n, 0))
+                    b = net.branch_heads["imu"](f)
+                    inertial = self._summarise(b["translation"], b["rotation"], b["s_t"], b["s_r"])
+            finally:
+                net.eval()
+        return fused, inertial
+
+    # ----------------------------------------------------------------- step
+    def step(self, obs: dict) -> Estimate:
+        valid = int(obs.get("image_valid", 1)) == 1
+        img = prepare_image(obs["image"], self.size) if valid else None
+        if not self.started:  # the episode's first frame: no motion to estimate
+            self.started = True
+            self.prev = img
+            return Estimate(np.zeros(6), np.eye(6) * 1e-6)
+        pair = None if (img is None or self.prev is None) else np.stack([self.prev, img])
+        fused, inertial = self._network(pair, obs["imu"], obs["imu_mask"])
+        if inertial is not None:
+            u, Q = inertial[0], np.diag(inertial[1] * self.q_scale)
+        else:
+            u, Q = None, np.diag(self.cv_q)
+            self.n_cv_predict += 1
+        self.ukf.predict(u, Q=Q)
+        if fused is not None:
+            self.ukf.update(fused[0], R=np.diag(fused[1] * self.r_scale))
+            self.n_updates += 1
+        else:
+            self.ukf.update(None)
+            self.n_predict_only += 1
+        self.prev = img
+        self.last = {"fused": fused, "inertial": inertial}
+        return Estimate(self.ukf.x.copy(), self.ukf.P.copy())
+
+
+def _factory(name: str):
+    def make(**cfg) -> ProposedVio:
+        return ProposedVio(model=name, **cfg)
+
+    make.__name__ = f"make_{name.replace('-', '_')}"
+    return make
+
+
+_DESCRIPTIONS = {
+    "proposed": "Proposed: multiscale CNN + IMU ViT, uncertainty-guided gate fusion, uncertainty loss, MC dropout + UKF",
+    "proposed-standard-fusion": "Proposed ablation: concatenated features, MSE loss (+ UKF)",
+    "proposed-adaptive-fusion": "Proposed ablation: gate fusion, MSE loss (+ UKF)",
+    "proposed-uncertainty-loss": "Proposed ablation: concatenated features, uncertainty loss (+ UKF)",
+    "proposed-vision-only": "Proposed ablation: visual branch only, uncertainty loss, constant-velocity UKF",
+}
+
+for _name, _variant in PROPOSED_MODELS.items():
+    register_model(_name, requires=() if _variant == "vision_only" else ("imu",),
+                   description=_DESCRIPTIONS[_name])(_factory(_name))

@@ -1,0 +1,741 @@
+"""Training of viobench's learned models: data, loop, validation, checkpoints, weights (docs/TRAINING.md).
+
+Models (`LEARNED_MODELS`): `proposed` and its ablation variants `proposed-standard-fusion`,
+`proposed-adaptive-fusion`, `proposed-uncertainty-loss`, `proposed-vision-only` (`ProposedNet`,
+`ProposedLoss`), and the peers `deepvo`, `selectfusion-soft`, `selectfusion-hard` (`learned_peers`).
+
+Data: the paper's split (`viobench.data.embedded.SPLITS`): training sequences 00, 01, 02, 05, 06, 08, 09,
+test 04, 07, 10 (never opened here). Validation is the last `val_fraction` (10 %) of the frames of each
+training sequence (its first `val_frames` frames with the CPU recipe), training pairs come from the rest.
+Samples are read through the data layer and the environment (`viobench.env.make_kitti_env`, native
+images, `reveal_ground_truth=True` for the targets, optionally corrupted: `train_corruption`), then
+resized with `prepare_image` (cv2.INTER_AREA, the same function the runtime models use).
+
+Checkpoints: `<out>/checkpoint.pt` (a dict of state dicts and tensors, loaded with
+`torch.load(weights_only=True)`) and its JSON sidecar `<out>/checkpoint.json` (model, config, recipe,
+step, epoch, history, numpy generator state, the .pt's sha256). Final weights: `<out>/<model>.pt` (the
+network's state dict) + `<out>/<model>.json`; installed into the weights directory. Every file is written
+to a temporary name and renamed (atomic).
+
+This module imports torch only inside functions, so `viobench.baselines.proposed` (torch-free) can use
+its weights lookup.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+FORMAT = "viobench-weights/1"
+CKPT_FORMAT = "viobench-checkpoint/1"
+
+# registered name -> (family, variant): family "proposed" (variant: an ABLATION_VARIANTS key) or "peer"
+LEARNED_MODELS: dict[str, tuple[str, str]] = {
+    "proposed": ("proposed", "all"),
+    "proposed-standard-fusion": ("proposed", "standard_fusion"),
+    "proposed-adaptive-fusion": ("proposed", "adaptive_fusion"),
+    "proposed-uncertainty-loss": ("proposed", "uncertainty_loss"),
+    "proposed-vision-only": ("proposed", "vision_only"),
+    "deepvo": ("peer", "deepvo"),
+    "selectfusion-soft": ("peer", "selectfusion-soft"),
+    "selectfusion-hard": ("peer", "selectfusion-hard"),
+}
+ABLATION_MODELS = ("proposed-standard-fusion", "proposed-adaptive-fusion", "proposed-uncertainty-loss",
+                   "proposed-vision-only", "proposed")
+PACKAGE_WEIGHTS = Path(__file__).resolve().parent / "weights"
+
+
+class WeightsNotFound(FileNotFoundError):
+    """No trained weights for a learned model; the message names the command that trains them."""
+
+
+class CheckpointError(ValueError):
+    """A corrupt, incomplete or mismatched checkpoint / weights file (the message names file and mismatch)."""
+
+
+def _check_model(model: str) -> tuple[str, str]:
+    if model not in LEARNED_MODELS:
+        raise ValueError(f"unknown learned model {model!r}; trainable: {', '.join(LEARNED_MODELS)}")
+    return LEARNED_MODELS[model]
+
+
+# ===================================================================== weights lookup
+def weights_dir() -> Path:
+    """Where trained weights are installed and looked up: $VIOBENCH_WEIGHTS or ~/.cache/viobench/weights."""
+    env = os.environ.get("VIOBENCH_WEIGHTS")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "viobench" / "weights"
+
+
+def train_command(model: str) -> str:
+    return f"viobench train --model {model}"
+
+
+def weights_candidates(model: str) -> list[Path]:
+    return [weights_dir() / f"{model}.pt", PACKAGE_WEIGHTS / f"{model}.pt"]
+
+
+def find_weights(model: str, weights: str | os.PathLike | None = None) -> Path:
+    """The weights file of `model`: `weights` if given, else the first of the weights directory
+    ($VIOBENCH_WEIGHTS or ~/.cache/viobench/weights) and the package (`viobench/baselines/weights/`).
+    Raises `WeightsNotFound` naming the places looked at and the training command."""
+    _check_model(model)
+    if weights is not None:
+        p = Path(weights).expanduser()
+        if not p.is_file():
+            raise WeightsNotFound(f"weights file {p} for model {model!r} does not exist; train it with "
+                                  f"`{train_command(model)} --out DIR` (writes DIR/{model}.pt)")
+        return p
+    for p in weights_candidates(model):
+        if p.is_file():
+            return p
+    looked = ", ".join(str(p) for p in weights_candidates(model))
+    raise WeightsNotFound(f"model {model!r} is not trained: no weights at {looked}. Train it with "
+                          f"`{train_command(model)}` (installs {weights_dir() / (model + '.pt')}), "
+                          "or pass weights=PATH (viobench run --config weights=PATH)")
+
+
+def preflight(models: Iterable[str], model_config: dict | None = None) -> list[str]:
+    """Problems that would make every cell of these models fail (missing weights), one message each."""
+    problems = []
+    for m in models:
+        if m in LEARNED_MODELS:
+            try:
+                find_weights(m, (model_config or {}).get("weights"))
+            except WeightsNotFound as e:
+                problems.append(str(e))
+    return problems
+
+
+# ===================================================================== images
+def resize_gray(img, size: tuple[int, int]) -> np.ndarray:
+    """A gray uint8 image resized to `size` = (w, h) with cv2.INTER_AREA (as the env resizes), uint8."""
+    import cv2
+
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = a[..., 0]
+    if (a.shape[1], a.shape[0]) != tuple(size):
+        a = cv2.resize(a, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(a, dtype=np.uint8)
+
+
+def prepare_image(img, size: tuple[int, int]) -> np.ndarray:
+    """A gray uint8 image -> float32 (h, w) in [0, 1] at `size` = (w, h) (`resize_gray`, then / 255)."""
+    return resize_gray(img, size).astype(np.float32) * (1.0 / 255.0)
+
+
+# ===================================================================== configs and networks
+def default_config(model: str) -> dict[str, Any]:
+    family, variant = _check_model(model)
+    if family == "proposed":
+        from viobench.baselines.proposed_config import ProposedConfig
+
+        return ProposedConfig().variant(variant).to_dict()
+    from viobench.baselines.learned_peers import PeerConfig
+
+    return PeerConfig.for_model(variant).to_dict()
+
+
+def make_config(model: str, config: dict[str, Any] | None = None):
+    """The config object of `model`: its default (the variant applied) updated by `config`."""
+    family, variant = _check_model(model)
+    d = {**default_config(model), **(config or {})}
+    if family == "proposed":
+        from viobench.baselines.proposed_config import ABLATION_VARIANTS, ProposedConfig
+
+        cfg = ProposedConfig.from_dict(d)
+        want = ABLATION_VARIANTS[variant]
+        bad = {k: getattr(cfg, k) for k, v in want.items() if getattr(cfg, k) != v}
+        if bad:
+            raise ValueError(f"model {model!r} is the {variant} variant ({want}); config overrides {bad} contradict it")
+        return cfg
+    from viobench.baselines.learned_peers import PEER_MODELS, PeerConfig
+
+    cfg = PeerConfig.from_dict(d)
+    if (cfg.kind, cfg.mask) != PEER_MODELS[variant]:
+        raise ValueError(f"model {model!r} needs kind/mask {PEER_MODELS[variant]}, config gives {(cfg.kind, cfg.mask)}")
+    return cfg
+
+
+def build_network(model: str, config: dict[str, Any] | None = None):
+    family, _ = _check_model(model)
+    cfg = make_config(model, config)
+    if family == "proposed":
+        from viobench.baselines.proposed_model import ProposedNet
+
+        return ProposedNet(cfg)
+    from viobench.baselines.learned_peers import build_peer
+
+    return build_peer(cfg)
+
+
+def seq_len_of(cfg) -> int:
+    return int(getattr(cfg, "seq_len", 1))
+
+
+# ===================================================================== recipes
+@dataclass(frozen=True)
+class Recipe:
+    """How a model is trained. `pairs_per_epoch` None = every training pair every epoch; else a fixed,
+    evenly spaced subsample (the same frames every epoch, spread over the sequences by their length)."""
+
+    name: str = "cpu"
+    epochs: int = 8
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 5.0
+    pairs_per_epoch: int | None = 4000
+    val_fraction: float = 0.1
+    val_frames: int | None = 100  # per sequence (the first frames of its validation tail); None = all
+    train_corruption: str = "none"  # comma-separated corruption strings, one drawn per sample
+    image_height: int | None = None  # None: the model config's (96 x 320 by default)
+    image_width: int | None = None
+    seed: int = 0
+    checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
+    sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
+
+    def replace(self, **kw) -> "Recipe":
+        kw = {k: v for k, v in kw.items() if v is not None}
+        if "sequences" in kw:
+            kw["sequences"] = tuple(kw["sequences"])
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["sequences"] = list(self.sequences)
+        return d
+
+
+RECIPES = {
+    # ~40-50 min for `proposed` on 1 thread of a 2-core CPU at 96 x 320 (docs/TRAINING.md)
+    "cpu": Recipe(),
+    # paper scale, for a GPU: every pair every epoch, the paper's added-noise training, native-ish size
+    "paper": Recipe(name="paper", epochs=60, batch_size=32, lr=1e-4, pairs_per_epoch=None, val_frames=None,
+                    train_corruption="none,imu_noise,blur,occlusion,frame_omission,imu_dropout",
+                    image_height=192, image_width=640, checkpoint_every=1000),
+}
+
+
+# ===================================================================== data
+class TrainingData:
+    """Windows of `seq_len` consecutive frame pairs from the training sequences, through the env.
+
+    `window(name, k, corruption, seed)` -> dict images (L+1, h, w) uint8 (frames k-L .. k; `_collate`
+    makes them float32 in [0, 1]),
+    imu (L, K, 6) float32, imu_mask (L, K) float32, target (L, 6) float64 (gt relative poses: translation,
+    rotation vector), valid (L+1,). Clean windows are cached in memory (they do not change)."""
+
+    def __init__(self, sequences: Iterable[str], size: tuple[int, int], seq_len: int = 1,
+                 dataset: str = "embedded", root: str | None = None, cache: bool = True):
+        from viobench.data import open_sequence
+
+        self.size, self.L = (int(size[0]), int(size[1])), int(seq_len)
+        self.root = None if dataset == "embedded" else root
+        if dataset == "kitti" and root is None:
+            raise ValueError("--dataset kitti needs --root")
+        self.seqs = {n: open_sequence(n, root=self.root, progress=True) for n in sequences}
+        for n, s in self.seqs.items():
+            if s.poses is None:
+                raise ValueError(f"training sequence {n} has no ground-truth poses")
+        self._envs: dict = {}
+        self._cache: dict | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.seqs)
+
+    def length(self, name: str) -> int:
+        return len(self.seqs[name])
+
+    def _env(self, name: str, corruption: str):
+        from viobench.env import make_kitti_env
+
+        key = (name, corruption)
+        if key not in self._envs:
+            self._envs[key] = make_kitti_env(self.seqs[name], corruption=corruption, reveal_ground_truth=True)
+        return self._envs[key]
+
+    def window(self, name: str, k: int, corruption: str = "none", seed: int = 0, length: int | None = None) -> dict:
+        L = self.L if length is None else int(length)
+        clean = corruption == "none"
+        key = (name, int(k), L)
+        if clean and self._cache is not None and key in self._cache:
+            return self._cache[key]
+        env = self._env(name, corruption)
+        obs, info = env.reset(seed=int(seed), options={"start": k - L, "stop": k + 1})
+        imgs, valid, imu, mask, target = [resize_gray(obs["image"], self.size)], [int(obs["image_valid"])], [], [], []
+        for _ in range(L):
+            obs, _, _, _, info = env.step(np.zeros(6))
+            imgs.append(resize_gray(obs["image"], self.size))
+            valid.append(int(obs["image_valid"]))
+            imu.append(np.asarray(obs["imu"], np.float32))
+            mask.append(np.asarray(obs["imu_mask"], np.float32))
+            target.append(np.asarray(info["gt_relative"], np.float64))
+        w = {"images": np.stack(imgs), "imu": np.stack(imu), "imu_mask": np.stack(mask),
+             "target": np.stack(target), "valid": np.asarray(valid)}
+        if clean and self._cache is not None:
+            self._cache[key] = w
+        return w
+
+
+def split_frames(n: int, val_fraction: float, seq_len: int, val_frames: int | None):
+    """(training window ends, validation frame range) of a sequence of n frames: validation = the last
+    ceil(val_fraction * n) frames (at most `val_frames` of them, from its start); a training window
+    (frames k-L .. k) lies entirely before it."""
+    n_val = max(2, int(math.ceil(val_fraction * n)))
+    v0 = n - n_val
+    v1 = n if val_frames is None else min(n, v0 + max(2, int(val_frames)))
+    train_ends = np.arange(seq_len, v0)
+    return train_ends, (v0, v1)
+
+
+def training_index(data: TrainingData, recipe: Recipe, seq_len: int) -> list[tuple[str, int]]:
+    """The fixed list of (sequence, window end) trained on each epoch."""
+    pools = {n: split_frames(data.length(n), recipe.val_fraction, seq_len, recipe.val_frames)[0] for n in data.seqs}
+    total = sum(len(p) for p in pools.values())
+    if total == 0:
+        raise ValueError("no training pairs: the sequences are too short for the validation split")
+    out: list[tuple[str, int]] = []
+    for n, pool in pools.items():
+        if recipe.pairs_per_epoch is None or recipe.pairs_per_epoch >= total:
+            pick = pool
+        else:
+            m = max(1, int(round(recipe.pairs_per_epoch * len(pool) / total)))
+            pick = pool[np.linspace(0, len(pool) - 1, m).round().astype(int)]
+        out += [(n, int(k)) for k in np.unique(pick)]
+    return out
+
+
+def _collate(windows: list[dict]) -> dict[str, np.ndarray]:
+    b = {k: np.stack([w[k] for w in windows]) for k in ("images", "imu", "imu_mask", "target")}
+    b["images"] = b["images"].astype(np.float32) * (1.0 / 255.0)  # exactly prepare_image's values
+    return b
+
+
+# ===================================================================== model adapters
+class _Adapter:
+    """What differs between the proposed network and the peers: inputs, loss, point prediction."""
+
+    def __init__(self, model: str, net):
+        self.model, self.net = model, net
+        self.family = LEARNED_MODELS[model][0]
+        self.cfg = net.config
+        if self.family == "proposed":
+            from viobench.baselines.proposed_loss import ProposedLoss
+
+            self.loss_fn = ProposedLoss(self.cfg)
+
+    def tensors(self, batch: dict, device):
+        import torch
+
+        images = torch.from_numpy(batch["images"]).to(device)
+        imu = torch.from_numpy(batch["imu"]).to(device)
+        mask = torch.from_numpy(batch["imu_mask"]).to(device)
+        target = torch.from_numpy(batch["target"]).to(device, torch.float32)
+        return images, imu, mask, target
+
+    def loss(self, batch: dict, device, step: int):
+        from viobench.baselines.proposed_loss import pose_vec_to_target
+
+        images, imu, mask, target = self.tensors(batch, device)
+        self.net.anneal(step)
+        t, e = pose_vec_to_target(target, self.cfg.euler_seq)
+        if self.family == "proposed":
+            out = self.net(images[:, -2:], imu[:, -1], mask[:, -1])
+            return self.loss_fn(out, t[:, -1], e[:, -1])
+        from viobench.baselines.learned_peers import peer_loss
+
+        return peer_loss(self.net(images, imu, mask), t, e, self.cfg.rot_weight)
+
+    def predict(self, batch: dict, device) -> np.ndarray:
+        """(B, 6) relative pose (translation, rotation vector) of each window's last pair, eval mode."""
+        import torch
+
+        from viobench.baselines.proposed_loss import prediction_to_pose_vec
+
+        images, imu, mask, _ = self.tensors(batch, device)
+        with torch.no_grad():
+            if self.family == "proposed":
+                out = self.net(images[:, -2:], imu[:, -1], mask[:, -1])
+                t, r = out["translation"], out["rotation"]
+            else:
+                out = self.net(images, imu, mask)
+                t, r = out["translation"][:, -1], out["rotation"][:, -1]
+            return prediction_to_pose_vec(t.double(), r.double(), self.cfg.euler_seq).cpu().numpy()
+
+
+def validate(adapter: _Adapter, data: TrainingData, recipe: Recipe, device, batch_size: int = 16) -> dict:
+    """The network alone (eval mode, no MC dropout, no filter) on each validation segment: relative poses
+    composed into a trajectory, scored with `viobench.metrics.evaluate_trajectory` (SE(3) alignment)."""
+    from viobench.geometry import integrate_relative, invert, vec_to_pose
+    from viobench.metrics import evaluate_trajectory
+
+    adapter.net.eval()
+    L = seq_len_of(adapter.cfg)
+    per_seq: dict[str, dict] = {}
+    for name in data.seqs:
+        n = data.length(name)
+        _, (v0, v1) = split_frames(n, recipe.val_fraction, L, recipe.val_frames)
+        rel = []
+        ks = list(range(v0 + 1, v1))
+        for i in range(0, len(ks), batch_size):
+            ws = [data.window(name, k, "none", 0, length=min(L, k - v0)) for k in ks[i:i + batch_size]]
+            # windows at the segment start are shorter: group by length
+            for length in sorted({w["imu"].shape[0] for w in ws}):
+                grp = [w for w in ws if w["imu"].shape[0] == length]
+                rel.append((length, adapter.predict(_collate(grp), device)))
+        rel_arr = np.concatenate([r for _, r in rel]) if rel else np.zeros((0, 6))
+        # restore frame order (groups were contiguous by length within each batch)
+        order = []
+        for i in range(0, len(ks), batch_size):
+            chunk = ks[i:i + batch_size]
+            lens = [min(L, k - v0) for k in chunk]
+            for length in sorted(set(lens)):
+                order += [k for k, ln in zip(chunk, lens) if ln == length]
+        rel_sorted = rel_arr[np.argsort(np.asarray(order))] if len(order) else rel_arr
+        est = integrate_relative(vec_to_pose(rel_sorted).reshape(-1, 4, 4))
+        P = np.asarray(data.seqs[name].poses, dtype=np.float64)[v0:v1]
+        gt = invert(P[0]) @ P
+        m = evaluate_trajectory(gt, est).values()
+        per_seq[name] = {k: m[k] for k in ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")}
+        per_seq[name]["frames"] = [v0, v1]
+    mean = {k: float(np.mean([s[k] for s in per_seq.values()]))
+            for k in ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")}
+    return {"mean": mean, "sequences": per_seq}
+
+
+# ===================================================================== files
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def _atomic_json(obj, path: Path) -> None:
+    _atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def sidecar_path(path: Path) -> Path:
+    return Path(path).with_suffix(".json")
+
+
+def _read_sidecar(path: Path, fmt: str) -> dict:
+    side = sidecar_path(path)
+    if not side.is_file():
+        raise CheckpointError(f"{path}: its JSON sidecar {side} is missing (it holds the config and recipe); "
+                              "the file is incomplete or not a viobench checkpoint")
+    try:
+        meta = json.loads(side.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{side}: not valid JSON ({e}); the checkpoint is corrupt") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise CheckpointError(f"{side}: format {meta.get('format') if isinstance(meta, dict) else None!r}, "
+                              f"expected {fmt!r}")
+    got = _sha256(path)
+    if meta.get("sha256") != got:
+        raise CheckpointError(f"{path}: checksum mismatch (sha256 {got[:12]}..., the sidecar {side.name} says "
+                              f"{str(meta.get('sha256'))[:12]}...): the file is corrupt or was replaced")
+    return meta
+
+
+def _torch_load(path: Path, device="cpu"):
+    import torch
+
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: cannot be read as a weights-only torch file ({type(e).__name__}: {e})") from None
+
+
+def _config_diff(a: dict, b: dict) -> list[str]:
+    keys = sorted(set(a) | set(b))
+    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+
+
+def _load_state(net, state: dict, path: Path) -> None:
+    own = net.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+              if k in state and tuple(state[k].shape) != tuple(v.shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            parts.append(f"unexpected {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        if shapes:
+            parts.append(f"shape mismatch (file vs network) {shapes[:5]}")
+        raise CheckpointError(f"{path}: the weights do not fit the network: " + "; ".join(parts))
+    net.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+
+
+def save_weights(net, path: str | Path, model: str, recipe: dict | None = None, metrics: dict | None = None,
+                 fp16: bool = False, extra: dict | None = None) -> Path:
+    """The network's state dict at `path` (fp16 floats with `fp16`) and its JSON sidecar."""
+    import torch
+
+    path = Path(path)
+    sd = {k: (v.half() if fp16 and v.is_floating_point() else v).detach().cpu().contiguous()
+          for k, v in net.state_dict().items()}
+    _atomic_torch_save(sd, path)
+    meta = {"format": FORMAT, "model": model, "config": net.config.to_dict(), "recipe": recipe,
+            "metrics": metrics, "dtype": "float16" if fp16 else "float32", "sha256": _sha256(path),
+            "torch": torch.__version__, **(extra or {})}
+    _atomic_json(meta, sidecar_path(path))
+    return path
+
+
+def load_weights(path: str | Path, model: str | None = None, config: dict | None = None, device: str = "cpu"):
+    """(network, sidecar) from weights written by `save_weights`. Checks, each with a clear error naming the
+    file: the sidecar exists and parses, the checksum, the model name (`model`), the config (`config`, when
+    given, must equal the sidecar's), and that every tensor fits the network built from the sidecar."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsNotFound(f"weights file {path} does not exist")
+    meta = _read_sidecar(path, FORMAT)
+    name = meta.get("model")
+    if model is not None and name != model:
+        raise CheckpointError(f"{path}: holds weights of model {name!r}, not {model!r}")
+    if name not in LEARNED_MODELS:
+        raise CheckpointError(f"{path}: unknown model {name!r} in the sidecar")
+    if config is not None:
+        want = make_config(name, config).to_dict()
+        diff = _config_diff(meta.get("config") or {}, want)
+        if diff:
+            raise CheckpointError(f"{path}: config mismatch (file vs requested): " + "; ".join(diff))
+    try:
+        net = build_network(name, meta.get("config"))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: the sidecar's config does not build model {name!r}: {e}") from None
+    state = _torch_load(path, device)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: expected a state dict, found {type(state).__name__}")
+    _load_state(net, state, path)
+    return net.to(device), meta
+
+
+def install_weights(src: Path, model: str, dest_dir: Path | None = None) -> Path:
+    dest_dir = Path(dest_dir) if dest_dir is not None else weights_dir()
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    dst = dest_dir / f"{model}.pt"
+    _atomic_write_bytes(dst, Path(src).read_bytes())
+    _atomic_write_bytes(sidecar_path(dst), sidecar_path(src).read_bytes())
+    return dst
+
+
+def export_fp16(src: Path, dst: Path) -> Path:
+    """Re-save weights as fp16 (the package's shipped copy), sidecar kept (recipe, metrics)."""
+    net, meta = load_weights(src)
+    keep = {k: v for k, v in meta.items() if k not in ("format", "model", "config", "recipe", "metrics", "dtype",
+                                                        "sha256", "torch")}
+    return save_weights(net, dst, meta["model"], meta.get("recipe"), meta.get("metrics"), fp16=True,
+                        extra={**keep, "exported_from": str(src)})
+
+
+# ===================================================================== the loop
+def resolve_device(device: str = "auto") -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device visible to torch (this torch build: "
+                         f"{torch.__version__}); use --device cpu")
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
+    return device
+
+
+def default_out(model: str) -> Path:
+    return Path.home() / ".cache" / "viobench" / "runs" / model
+
+
+def _log(msg: str, log_path: Path | None) -> None:
+    print(msg, file=sys.stderr, flush=True)
+    if log_path is not None:
+        with open(log_path, "a") as f:
+            f.write(msg + "\n")
+
+
+def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = None, *, config: dict | None = None,
+          dataset: str = "embedded", root: str | None = None, device: str = "auto", resume: bool = False,
+          epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
+          progress: bool = True, install: bool = True, threads: int | None = 1) -> dict:
+    """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
+
+    `max_steps` stops after that many optimiser steps in total (tests; the checkpoint then allows resuming).
+    `threads`: torch.set_num_threads (default 1; None leaves it)."""
+    import torch
+    from tqdm import tqdm
+
+    _check_model(model)
+    if isinstance(recipe, str):
+        if recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
+        recipe = RECIPES[recipe]
+    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption)
+    from viobench.data.embedded import SPLITS
+
+    leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))
+    if leaked:
+        raise ValueError(f"recipe trains on test sequence(s) {leaked}; the test split {SPLITS['test']} is never trained on")
+    if threads:
+        torch.set_num_threads(int(threads))
+    dev = resolve_device(device)
+    cfg_over = dict(config or {})
+    if recipe.image_height:
+        cfg_over.setdefault("image_height", recipe.image_height)
+    if recipe.image_width:
+        cfg_over.setdefault("image_width", recipe.image_width)
+    torch.manual_seed(recipe.seed)
+    net = build_network(model, cfg_over).to(dev)
+    cfg = net.config
+    cfg_dict = cfg.to_dict()
+    out = Path(out) if out is not None else default_out(model)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "train_log.txt"
+    ckpt = out / "checkpoint.pt"
+    opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    L = seq_len_of(cfg)
+    data = TrainingData(recipe.sequences, (cfg.image_width, cfg.image_height), L, dataset=dataset, root=root,
+                        cache=True)
+    index = training_index(data, recipe, L)
+    steps_per_epoch = math.ceil(len(index) / recipe.batch_size)
+    total_steps = steps_per_epoch * recipe.epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, total_steps) / max(total_steps, 1))) * 0.95 + 0.05)
+    step, epoch, batch_in_epoch = 0, 0, 0
+    history: list[dict] = []
+    corrs = [c.strip() for c in recipe.train_corruption.split(",") if c.strip()] or ["none"]
+
+    if resume:
+        if not ckpt.is_file():
+            raise CheckpointError(f"--resume: no checkpoint at {ckpt}")
+        meta = _read_sidecar(ckpt, CKPT_FORMAT)
+        if meta.get("model") != model:
+            raise CheckpointError(f"{ckpt}: checkpoint of model {meta.get('model')!r}, not {model!r}")
+        diff = _config_diff(meta.get("config") or {}, cfg_dict)
+        if diff:
+            raise CheckpointError(f"{ckpt}: config mismatch (checkpoint vs this run): " + "; ".join(diff))
+        rdiff = _config_diff(meta.get("recipe") or {}, recipe.to_dict())
+        if rdiff:
+            raise CheckpointError(f"{ckpt}: recipe mismatch (checkpoint vs this run): " + "; ".join(rdiff))
+        state = _torch_load(ckpt)
+        if not isinstance(state, dict) or not {"model", "optimizer", "scheduler", "torch_rng"} <= set(state):
+            raise CheckpointError(f"{ckpt}: not a viobench training checkpoint (keys {sorted(state)[:6]})")
+        _load_state(net, state["model"], ckpt)
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        step, epoch, batch_in_epoch = int(meta["step"]), int(meta["epoch"]), int(meta["batch_in_epoch"])
+        history = list(meta.get("history") or [])
+        _log(f"resumed {model} from {ckpt} at step {step} (epoch {epoch + 1}, batch {batch_in_epoch})", log_path)
+    else:
+        _log(f"training {model} ({recipe.name} recipe) on {', '.join(recipe.sequences)} -> {out}; "
+             f"{len(index)} windows/epoch x {recipe.epochs} epochs, batch {recipe.batch_size}, "
+             f"{cfg.image_height}x{cfg.image_width}, device {dev}, corruption {recipe.train_corruption}", log_path)
+
+    def save_ckpt() -> None:
+        state = {"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                 "torch_rng": torch.get_rng_state()}
+        _atomic_torch_save(state, ckpt)
+        _atomic_json({"format": CKPT_FORMAT, "model": model, "config": cfg_dict, "recipe": recipe.to_dict(),
+                      "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "history": history,
+                      "sha256": _sha256(ckpt), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}, sidecar_path(ckpt))
+
+    t_start = time.time()
+    stopped = False
+    adapter = _Adapter(model, net)
+    while epoch < recipe.epochs and not stopped:
+        rng = np.random.default_rng([recipe.seed, epoch])  # the epoch's order and corruption draws
+        order = rng.permutation(len(index))
+        draws = rng.integers(0, len(corrs), size=len(index))
+        cseeds = rng.integers(0, 2 ** 31 - 1, size=len(index))
+        net.train()
+        bar = tqdm(total=steps_per_epoch, initial=batch_in_epoch, desc=f"{model} epoch {epoch + 1}/{recipe.epochs}",
+                   disable=not progress, dynamic_ncols=True, file=sys.stderr)
+        running = []
+        for b in range(batch_in_epoch, steps_per_epoch):
+            idx = order[b * recipe.batch_size:(b + 1) * recipe.batch_size]
+            batch = _collate([data.window(*index[i], corruption=corrs[draws[i]], seed=int(cseeds[i])) for i in idx])
+            loss, parts = adapter.loss(batch, dev, step)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if recipe.grad_clip:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), recipe.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            batch_in_epoch = b + 1
+            running.append({k: float(v) for k, v in parts.items()})
+            bar.set_postfix(loss=f"{float(parts['total']):.4f}", refresh=False)
+            bar.update(1)
+            if step % recipe.checkpoint_every == 0:
+                save_ckpt()
+            if max_steps is not None and step >= max_steps:
+                stopped = True
+                break
+        bar.close()
+        if stopped and batch_in_epoch < steps_per_epoch:
+            save_ckpt()
+            break
+        val = validate(adapter, data, recipe, dev)
+        ep = {"epoch": epoch + 1, "step": step, "seconds": round(time.time() - t_start, 1),
+              "train": {k: float(np.mean([r[k] for r in running])) for k in running[0]} if running else {},
+              "val": val}
+        history.append(ep)
+        m = val["mean"]
+        _log(f"epoch {epoch + 1}: train loss {ep['train'].get('total', float('nan')):.4f}, val ATE "
+             f"{m['ate_trans_m']:.3f} m / {m['ate_rot_deg']:.3f} deg, RPE {m['rpe_trans_m']:.4f} m / "
+             f"{m['rpe_rot_deg']:.4f} deg ({ep['seconds']} s)", log_path)
+        epoch += 1
+        batch_in_epoch = 0
+        save_ckpt()
+    done = epoch >= recipe.epochs
+    summary = {"model": model, "out": str(out), "checkpoint": str(ckpt), "step": step, "epoch": epoch,
+               "finished": done, "history": history, "weights": None, "installed": None}
+    _atomic_json(history, out / "metrics.json")
+    if done:
+        final = out / f"{model}.pt"
+        save_weights(net, final, model, recipe.to_dict(), history[-1]["val"] if history else None,
+                     extra={"history": history, "steps": step})
+        summary["weights"] = str(final)
+        if install:
+            summary["installed"] = str(install_weights(final, model))
+        _log(f"{model}: finished, weights {final}" + (f", installed {summary['installed']}" if install else ""),
+             log_path)
+    return summary

@@ -1,0 +1,211 @@
+"""The leaderboard as one self-contained static HTML file (inline CSS and vanilla JS, PNGs as data: URLs).
+
+    to_html(boards, reference, figures) -> str
+
+It opens from disk, needs no server and loads nothing. Every board table is sortable: a header is a button;
+clicking sorts by that column (numbers numerically, "failed" after every number, "-" last in both
+directions) and sets `aria-sort` on the header. Every numeric cell carries its full-precision value in
+`data-sort` (what the tests read back). The paper's reported figures are a separate section, not sortable
+and not ranked.
+"""
+
+from __future__ import annotations
+
+import base64
+from html import escape
+
+from viobench.leaderboard.build import RUN_COLUMNS, Board, Column, Value, run_rows
+from viobench.leaderboard.reference import METRIC_NAMES, REFERENCE_LABEL, RefTable, cell_text
+
+CSS = """
+:root { --fg: #1d2327; --muted: #59636e; --line: #d0d7de; --head: #f3f5f7; --sub: #fff8e1; --fail: #b3261e; }
+* { box-sizing: border-box; }
+body { font: 13px/1.4 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--fg); margin: 0; }
+main { max-width: 1500px; margin: 0 auto; padding: 1rem 1.5rem 3rem; }
+h1 { font-size: 1.6rem; margin: 0.4rem 0; } h2 { font-size: 1.25rem; margin-top: 2.2rem; }
+h3 { font-size: 1.05rem; margin-top: 1.6rem; }
+p.caption { color: var(--muted); margin: 0.2rem 0; font-size: 0.92rem; }
+.scroll { overflow-x: auto; margin: 0.6rem 0; }
+table { border-collapse: collapse; font-variant-numeric: tabular-nums; }
+th, td { border: 1px solid var(--line); padding: 0.25rem 0.5rem; }
+td.num { text-align: right; white-space: nowrap; } td.text { text-align: left; }
+thead th { background: var(--head); vertical-align: bottom; font-weight: 600; }
+thead th button { all: unset; cursor: pointer; display: block; width: 100%; }
+thead th button:focus-visible { outline: 2px solid #0969da; }
+thead th button::after { content: " \\2195"; color: var(--muted); font-size: 0.8em; }
+thead th[aria-sort="ascending"] button::after { content: " \\25B2"; color: var(--fg); }
+thead th[aria-sort="descending"] button::after { content: " \\25BC"; color: var(--fg); }
+tr.submitted td, tr.submitted th { background: var(--sub); }
+table.leaderboard tbody th { position: sticky; left: 0; background: #fff; z-index: 1; text-align: left;
+                             white-space: nowrap; }
+table.leaderboard thead th:nth-child(2) { position: sticky; left: 0; z-index: 2; }
+thead th { max-width: 9em; }
+td.failed { color: var(--fail); font-weight: 600; }
+.badge { display: inline-block; font-size: 0.75em; padding: 0 0.35em; border-radius: 0.3em; margin-left: 0.3em;
+         background: #ffe08a; color: #4d3800; }
+figure { margin: 1rem 0; } figure img { max-width: 100%; height: auto; border: 1px solid var(--line); }
+figcaption { color: var(--muted); font-size: 0.9rem; }
+section.reference { border-top: 3px double var(--line); margin-top: 3rem; }
+section.reference table td, section.reference table th { background: #f6f8fa; }
+.notice { border-left: 4px solid #d4a72c; background: #fff8c5; padding: 0.5rem 0.8rem; }
+details { margin: 0.8rem 0; } summary { cursor: pointer; }
+"""
+
+JS = r"""
+(function () {
+  "use strict";
+  function sortValue(td, numeric) {
+    var v = td.getAttribute("data-sort");
+    if (v === null || v === "") { return null; }
+    return numeric ? parseFloat(v) : v.toLowerCase();
+  }
+  function sortTable(table, index, th) {
+    var numeric = th.getAttribute("data-type") === "num";
+    var ascending = th.getAttribute("aria-sort") !== "ascending";
+    var heads = table.tHead.rows[0].cells;
+    for (var h = 0; h < heads.length; h++) {
+      if (heads[h].hasAttribute("aria-sort")) { heads[h].setAttribute("aria-sort", "none"); }
+    }
+    th.setAttribute("aria-sort", ascending ? "ascending" : "descending");
+    var body = table.tBodies[0];
+    var rows = Array.prototype.slice.call(body.rows);
+    var keyed = rows.map(function (row, i) { return [sortValue(row.cells[index], numeric), i, row]; });
+    keyed.sort(function (a, b) {
+      if (a[0] === null || b[0] === null) {  // missing values last, whatever the direction
+        if (a[0] === null && b[0] === null) { return a[1] - b[1]; }
+        return a[0] === null ? 1 : -1;
+      }
+      var c;
+      if (numeric) { c = a[0] === b[0] ? 0 : (a[0] < b[0] ? -1 : 1); }
+      else { c = a[0].localeCompare(b[0]); }
+      if (c === 0) { return a[1] - b[1]; }
+      return ascending ? c : -c;
+    });
+    keyed.forEach(function (k) { body.appendChild(k[2]); });
+  }
+  var tables = document.querySelectorAll("table.sortable");
+  Array.prototype.forEach.call(tables, function (table) {
+    var heads = table.tHead.rows[0].cells;
+    Array.prototype.forEach.call(heads, function (th, index) {
+      var button = th.querySelector("button");
+      if (button) { button.addEventListener("click", function () { sortTable(table, index, th); }); }
+    });
+  });
+}());
+"""
+
+
+def _cell(c: Column, v: Value | None) -> str:
+    v = v or Value("missing")
+    cls = ["num" if c.kind == "num" else "text"] + (["failed"] if v.state == "failed" else [])
+    sort = v.sort if c.kind == "num" else v.text
+    return (f'<td class="{" ".join(cls)}" data-key="{escape(c.key)}" data-sort="{escape(sort)}">'
+            f"{escape(v.text)}</td>")
+
+
+def _head(columns: list[Column], sortable: bool = True) -> str:
+    out = []
+    for c in columns:
+        title = f' title="{escape(c.help)}"' if c.help else ""
+        if sortable:
+            out.append(f'<th scope="col" data-key="{escape(c.key)}" data-type="{c.kind}" aria-sort="none"{title}>'
+                       f'<button type="button">{escape(c.label)}</button></th>')
+        else:
+            out.append(f'<th scope="col"{title}>{escape(c.label)}</th>')
+    return "<thead><tr>" + "".join(out) + "</tr></thead>"
+
+
+def _img(title: str, png: bytes) -> str:
+    data = base64.b64encode(png).decode("ascii")
+    return (f'<figure><img alt="{escape(title)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{escape(title)}</figcaption></figure>")
+
+
+def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) -> str:
+    out = [f'<section class="board" id="board-{escape(b.slug)}" data-dataset="{escape(b.dataset)}" '
+           f'data-alignment="{escape(b.alignment)}">', f"<h2>{escape(b.title)}</h2>"]
+    out += [f'<p class="caption">{escape(line)}</p>' for line in b.caption()]
+    out.append(f'<div class="scroll"><table class="sortable leaderboard" data-board="{escape(b.slug)}">')
+    out.append(_head(b.columns))
+    out.append("<tbody>")
+    for r in b.rows:
+        cells = []
+        for c in b.columns:
+            if c.key == "model":
+                badge = '<span class="badge">submitted</span>' if r.provenance == "submitted" else ""
+                info = f' title="{escape(r.info)}"' if r.info else ""
+                cells.append(f'<th scope="row" class="text" data-key="model" data-sort="{escape(r.model)}"{info}>'
+                             f"{escape(r.model)}{badge}</th>")
+            else:
+                cells.append(_cell(c, r.values.get(c.key)))
+        out.append(f'<tr class="{r.provenance}" data-model="{escape(r.model)}" data-provenance="{r.provenance}">'
+                   + "".join(cells) + "</tr>")
+    out.append("</tbody></table></div>")
+    subs = [r for r in b.rows if r.provenance == "submitted"]
+    if subs:
+        out.append('<p class="caption">Highlighted rows are submitted: trajectories from their authors, scored by '
+                   "viobench with the same metrics (" + escape("; ".join(
+                       r.model + (f" - {r.info}" if r.info else "") for r in subs)) + ").</p>")
+    if b.notes:
+        out.append("<h3>Failures</h3><ul>" + "".join(f"<li>{escape(n)}</li>" for n in b.notes) + "</ul>")
+    for title, png in (figures or {}).values():
+        out.append(_img(title, png))
+    runs = run_rows(b)
+    out.append(f"<details><summary>All {len(runs)} runs of this board (the stored numbers)</summary>"
+               f'<div class="scroll"><table class="sortable runs" data-board="{escape(b.slug)}">')
+    out.append(_head(RUN_COLUMNS))
+    out.append("<tbody>")
+    for row in runs:
+        out.append("<tr>" + "".join(_cell(c, row.get(c.key)) for c in RUN_COLUMNS) + "</tr>")
+    out.append("</tbody></table></div></details></section>")
+    return "\n".join(out)
+
+
+def reference_html(tables: list[RefTable]) -> str:
+    out = ['<section class="reference" id="reference" aria-labelledby="reference-title">',
+           f'<h2 id="reference-title">The paper\'s reported figures ({escape(REFERENCE_LABEL)})</h2>',
+           '<p class="notice">Transcribed from Tables 1-3 of the paper (Alaba and Motai, "Uncertainty-Aware Adaptive '
+           "Sensor Fusion for Autonomous Navigation\"), in the paper's units, which it does not state (ATE-trans "
+           "presumably in m). Not measured by viobench, not comparable with the boards above, not ranked.</p>"]
+    for t in tables:
+        out.append(f'<h3>{escape(t.title)}</h3>')
+        out += [f'<p class="caption">{escape(c)}</p>' for c in t.comments]
+        if t.marked:
+            out.append('<p class="caption">*: the paper\'s ATE covers translation and rotation together.</p>')
+        cols = [Column("label", t.row_header, "text")] + [
+            Column(f"{s}:{m}", f"{s} {METRIC_NAMES[m]}") for s in t.sequences for m in t.metrics]
+        out.append(f'<div class="scroll"><table class="reference" data-table="{escape(t.name)}">')
+        out.append(_head(cols, sortable=False))
+        out.append("<tbody>")
+        for lab, _ in t.rows:
+            cells = [f'<th scope="row" class="text">{escape(lab)}</th>']
+            cells += [f'<td class="num">{escape(cell_text(t, lab, s, m))}</td>' for s in t.sequences for m in t.metrics]
+            out.append("<tr>" + "".join(cells) + "</tr>")
+        out.append("</tbody></table></div>")
+    out.append("</section>")
+    return "\n".join(out)
+
+
+def to_html(boards: list[Board], reference: list[RefTable], figures: dict[str, dict[str, tuple[str, bytes]]] | None = None,
+            sources: list[str] | None = None, problems: list[str] | None = None, generated: str = "") -> str:
+    figures = figures or {}
+    nav = "".join(f'<li><a href="#board-{escape(b.slug)}">{escape(b.title)}</a> ({len(b.rows)} models)</li>'
+                  for b in boards)
+    nav += "<li><a href=\"#reference\">The paper's reported figures (not re-run)</a></li>"
+    body = ["<h1>viobench leaderboard</h1>",
+            '<p>Visual-inertial odometry under sensor degradation, measured by viobench from result records'
+            + (f" ({escape(', '.join(sources))})" if sources else "") + ". One board per dataset and protocol; "
+            "boards are never mixed. Click a column header to sort.</p>",
+            f'<p class="caption">{escape(generated)}</p>' if generated else "",
+            f"<nav><ul>{nav}</ul></nav>"]
+    if not boards:
+        body.append("<p>No records.</p>")
+    body += [board_html(b, figures.get(b.slug)) for b in boards]
+    if problems:
+        body.append("<h2>Skipped invalid record files</h2><ul>" + "".join(f"<li>{escape(p)}</li>" for p in problems)
+                    + "</ul>")
+    body.append(reference_html(reference))
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
+            "<title>viobench leaderboard</title>\n<style>" + CSS + "</style>\n</head>\n<body>\n<main>\n"
+            + "\n".join(x for x in body if x) + "\n</main>\n<script>" + JS + "</script>\n</body>\n</html>\n")

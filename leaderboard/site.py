@@ -1,0 +1,82 @@
+"""`write_leaderboard`: LEADERBOARD.md, index.html and the figures, from records.
+
+    write_leaderboard(sources=None, out="leaderboard_out", reference_model="stereo-vo", plots=True) -> Site
+
+Writes `<out>/LEADERBOARD.md` (Markdown; its images in `<out>/images/`), `<out>/index.html` (one
+self-contained file: the same tables and the same figures inline) — each file to a temporary name, then
+renamed.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+from viobench.leaderboard.build import DEFAULT_REFERENCE, Board, build_boards, to_markdown
+from viobench.leaderboard.records import load_sources
+from viobench.leaderboard.reference import RefTable, load_reference
+
+DEFAULT_OUT = "leaderboard_out"
+
+
+@dataclass
+class Site:
+    boards: list[Board]
+    reference: list[RefTable]
+    markdown: Path
+    html: Path
+    images: list[Path] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    n_records: int = 0
+
+
+def _write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Path = DEFAULT_OUT,
+                      reference_model: str | None = DEFAULT_REFERENCE, plots: bool = True,
+                      skip_invalid: bool = False) -> Site:
+    from viobench.leaderboard.html import to_html
+
+    out = Path(out)
+    loaded = load_sources(sources, skip_invalid=skip_invalid)
+    boards = build_boards(loaded.records, reference_model)
+    reference = load_reference()
+    figures: dict[str, dict[str, tuple[str, bytes]]] = {}
+    md_images: dict[str, dict[str, str]] = {}
+    written = []
+    if plots:
+        from viobench.leaderboard.figures import board_figures, safe_name
+
+        for b in boards:
+            figs = board_figures(b)
+            figures[b.slug] = figs
+            md_images[b.slug] = {}
+            for name, (title, png) in figs.items():
+                rel = f"images/{b.slug}_{safe_name(name)}.png"
+                _write(out / rel, png)
+                written.append(out / rel)
+                md_images[b.slug][title] = rel
+    stamp = f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} from " \
+            f"{len(loaded.records)} record(s)."
+    from viobench.leaderboard.records import ENTRIES_DIR
+
+    shown = ["leaderboard/entries, the project's published records" if Path(s).resolve() == ENTRIES_DIR else str(s)
+             for s in loaded.sources]
+    md = to_markdown(boards, reference, md_images, shown, loaded.problems)
+    html = to_html(boards, reference, figures, shown, loaded.problems, stamp)
+    _write(out / "LEADERBOARD.md", md.encode("utf-8"))
+    _write(out / "index.html", html.encode("utf-8"))
+    return Site(boards, reference, out / "LEADERBOARD.md", out / "index.html", written, loaded.problems,
+                len(loaded.records))

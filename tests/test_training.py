@@ -1,0 +1,150 @@
+"""Training pipeline on tests/data/kitti_mini (real KITTI 06 frames): loss goes down, checkpoints round-trip,
+corrupt / mismatched files fail clearly, resume continues, untrained models name their training command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from viobench.baselines import training as T  # noqa: E402
+
+MINI = Path(__file__).parent / "data" / "kitti_mini"
+TINY = {"image_height": 32, "image_width": 96}
+
+
+def tiny_recipe(**kw) -> T.Recipe:
+    base = dict(name="tiny", epochs=2, batch_size=4, lr=1e-3, pairs_per_epoch=8, val_frames=None,
+                sequences=("06",), checkpoint_every=1000)
+    return T.Recipe(**{**base, **kw})
+
+
+def tiny_train(model, out, **kw):
+    recipe = kw.pop("recipe", tiny_recipe())
+    return T.train(model, recipe, out, dataset="kitti", root=str(MINI), config=TINY, progress=False,
+                   install=False, **kw)
+
+
+@pytest.fixture(autouse=True)
+def _isolated_weights(tmp_path, monkeypatch):
+    monkeypatch.setenv("VIOBENCH_WEIGHTS", str(tmp_path / "weights"))
+    monkeypatch.setattr(T, "PACKAGE_WEIGHTS", tmp_path / "no-package-weights")
+
+
+def test_split_keeps_validation_apart():
+    ends, (v0, v1) = T.split_frames(51, 0.1, 1, None)
+    assert (v0, v1) == (45, 51) and ends.max() < v0 and ends.min() == 1
+    ends3, _ = T.split_frames(51, 0.1, 3, 4)
+    assert ends3.min() == 3
+    data = T.TrainingData(["06"], (96, 32), 1, dataset="kitti", root=str(MINI))
+    idx = T.training_index(data, tiny_recipe(), 1)
+    assert idx == T.training_index(data, tiny_recipe(), 1)  # fixed subsample
+    assert len(idx) == 8 and all(k < v0 for _, k in idx)
+    w = data.window("06", idx[0][1])
+    assert w["images"].shape == (2, 32, 96) and w["images"].dtype == np.uint8
+    assert w["imu"].shape == (1, 11, 6) and np.linalg.norm(w["target"][0, :3]) > 0.1  # the car moves
+
+
+def test_test_split_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="test"):
+        T.train("proposed", tiny_recipe(sequences=("06", "07")), tmp_path, dataset="kitti", root=str(MINI),
+                config=TINY, progress=False, install=False)
+
+
+def test_tiny_training_lowers_loss(tmp_path):
+    s = tiny_train("proposed", tmp_path / "run", recipe=tiny_recipe(epochs=5))
+    losses = [h["train"]["total"] for h in s["history"]]
+    assert s["finished"] and len(losses) == 5
+    assert losses[-1] < losses[0], losses
+    val = s["history"][-1]["val"]["mean"]
+    assert np.isfinite(val["ate_trans_m"]) and np.isfinite(val["rpe_trans_m"])
+    net, meta = T.load_weights(s["weights"], "proposed")
+    assert meta["recipe"]["name"] == "tiny" and meta["config"]["image_height"] == 32
+    assert (tmp_path / "run" / "metrics.json").is_file() and (tmp_path / "run" / "train_log.txt").is_file()
+
+
+def _saved(tmp_path, model="proposed-vision-only"):
+    torch.manual_seed(0)
+    net = T.build_network(model, TINY)
+    path = T.save_weights(net, tmp_path / f"{model}.pt", model, {"name": "test"})
+    return net, path
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    net, path = _saved(tmp_path)
+    net2, meta = T.load_weights(path, "proposed-vision-only", config=TINY)
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, net2.state_dict()[k]), k
+    # fp16 export loads back into a float32 network
+    p16 = T.export_fp16(path, tmp_path / "half" / "proposed-vision-only.pt")
+    n16, m16 = T.load_weights(p16)
+    assert m16["dtype"] == "float16" and next(n16.parameters()).dtype == torch.float32
+    # mismatched config / model name
+    with pytest.raises(T.CheckpointError, match=r"config mismatch.*feature_dim"):
+        T.load_weights(path, config={**TINY, "feature_dim": 128})
+    with pytest.raises(T.CheckpointError, match="not 'proposed'"):
+        T.load_weights(path, "proposed")
+    # corrupt bytes: checksum
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    bad = tmp_path / "bad" / "proposed-vision-only.pt"
+    bad.parent.mkdir()
+    bad.write_bytes(bytes(raw))
+    (bad.with_suffix(".json")).write_text(path.with_suffix(".json").read_text())
+    with pytest.raises(T.CheckpointError, match=r"bad.*checksum mismatch"):
+        T.load_weights(bad)
+    # unreadable torch file with a matching checksum
+    bad.write_bytes(b"not a torch file")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    meta["sha256"] = T._sha256(bad)
+    bad.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(T.CheckpointError, match="cannot be read as a weights-only torch file"):
+        T.load_weights(bad)
+    # a config in the sidecar that the tensors do not fit
+    bad.write_bytes(path.read_bytes())
+    meta = json.loads(path.with_suffix(".json").read_text())
+    meta["config"]["feature_dim"] = 64
+    bad.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(T.CheckpointError, match="do not fit the network.*shape mismatch"):
+        T.load_weights(bad)
+    # broken / missing sidecar
+    bad.with_suffix(".json").write_text("{not json")
+    with pytest.raises(T.CheckpointError, match="not valid JSON"):
+        T.load_weights(bad)
+    bad.with_suffix(".json").unlink()
+    with pytest.raises(T.CheckpointError, match="sidecar .* is missing"):
+        T.load_weights(bad)
+
+
+def test_resume_continues_from_saved_step(tmp_path):
+    out = tmp_path / "run"
+    r = tiny_recipe(epochs=2, checkpoint_every=1)
+    s1 = tiny_train("proposed-standard-fusion", out, recipe=r, max_steps=3)
+    assert not s1["finished"] and s1["step"] == 3 and s1["weights"] is None
+    meta = json.loads((out / "checkpoint.json").read_text())
+    assert (meta["step"], meta["epoch"], meta["batch_in_epoch"]) == (3, 1, 1)
+    with pytest.raises(T.CheckpointError, match="recipe mismatch.*lr"):
+        tiny_train("proposed-standard-fusion", out, recipe=r.replace(lr=0.5), resume=True)
+    with pytest.raises(T.CheckpointError, match="config mismatch"):
+        T.train("proposed-standard-fusion", r, out, dataset="kitti", root=str(MINI), resume=True,
+                config={"image_height": 40, "image_width": 96}, progress=False, install=False)
+    s2 = tiny_train("proposed-standard-fusion", out, recipe=r, resume=True)
+    assert s2["finished"] and s2["step"] == 4 and [h["epoch"] for h in s2["history"]] == [1, 2]
+    # a corrupted checkpoint is refused clearly
+    (out / "checkpoint.pt").write_bytes(b"garbage")
+    with pytest.raises(T.CheckpointError, match="checkpoint.pt: checksum mismatch"):
+        tiny_train("proposed-standard-fusion", out, recipe=r, resume=True)
+
+
+def test_untrained_model_names_the_training_command(tmp_path):
+    with pytest.raises(T.WeightsNotFound, match=r"not trained.*viobench train --model deepvo"):
+        T.find_weights("deepvo")
+    assert "viobench train --model proposed" in T.preflight(["proposed", "stereo-vo"])[0]
+    _, path = _saved(tmp_path / "w", "deepvo")
+    assert T.find_weights("deepvo", path) == path
+    T.install_weights(path, "deepvo")
+    assert T.find_weights("deepvo") == tmp_path / "weights" / "deepvo.pt"

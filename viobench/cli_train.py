@@ -1,0 +1,107 @@
+"""`viobench train` (train one learned model) and `viobench ablation` (train the missing variants, run them
+on the test split, write the ablation table). See docs/TRAINING.md.
+
+    viobench train --model M [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
+                   [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
+                   [--threads N] [--no-install] [--quiet]
+    viobench ablation [--recipe cpu|paper] [--epochs N] [--out DIR] [--train-out DIR] [--frames START:STOP]
+                      [--sequences 04,07,10] [--device ...] [--jobs N] [--quiet]
+
+torch is imported only when a command runs (building the parser stays light).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _recipe_choices() -> list[str]:
+    return ["cpu", "paper"]
+
+
+def _train(args: argparse.Namespace) -> int:
+    from viobench.baselines import training as T
+
+    summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
+                      resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
+                      progress=not args.quiet, install=not args.no_install, threads=args.threads or None)
+    if summary["history"]:
+        m = summary["history"][-1]["val"]["mean"]
+        print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
+              f"{m['ate_trans_m']:.3f} m / {m['ate_rot_deg']:.3f} deg, RPE {m['rpe_trans_m']:.4f} m / "
+              f"{m['rpe_rot_deg']:.4f} deg")
+    if summary["weights"]:
+        print(f"weights: {summary['weights']}" + (f" (installed: {summary['installed']})" if summary["installed"] else ""))
+    print(f"checkpoint: {summary['checkpoint']} (resume with --resume --out {summary['out']})")
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from viobench.baselines import training as T
+    from viobench.report import write_report
+    from viobench.runner import LocalExecutor, make_cells, run_grid
+
+    trained = []
+    for m in T.ABLATION_MODELS:
+        try:
+            print(f"{m}: weights {T.find_weights(m)} (skipping training)")
+        except T.WeightsNotFound:
+            out = None if args.train_out is None else Path(args.train_out) / m
+            T.train(m, args.recipe, out, dataset=args.dataset, root=args.root, device=args.device,
+                    epochs=args.epochs, resume=bool(out is not None and (Path(out) / "checkpoint.pt").is_file()),
+                    progress=not args.quiet, threads=args.threads or None)
+            trained.append(m)
+    seqs = [s for s in (args.sequences or "04,07,10").split(",") if s]
+    cells = make_cells(T.ABLATION_MODELS, ["none"], sequences=seqs, dataset=args.dataset, root=args.root,
+                       frames=args.frames, progress=not args.quiet)
+    summary = run_grid(cells, args.out, LocalExecutor(args.jobs), progress=not args.quiet)
+    for r in summary.failed:
+        print(f"failed: {r.cell_id}: {r.status['reason']}", file=sys.stderr)
+    rep = write_report(args.out)
+    for t in rep.tables:
+        if t.name.startswith("ablation"):
+            from viobench.tables import to_markdown
+
+            print(to_markdown(t))
+    print(f"trained: {', '.join(trained) or 'none'}; report: {Path(args.out) / 'report'}")
+    return 1 if summary.failed else 0
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a learned model (proposed, its ablation variants, peers)")
+    p.add_argument("--model", required=True,
+                   help="proposed, proposed-standard-fusion, proposed-adaptive-fusion, proposed-uncertainty-loss, "
+                        "proposed-vision-only, deepvo, selectfusion-soft or selectfusion-hard")
+    p.add_argument("--recipe", choices=_recipe_choices(), default="cpu",
+                   help="cpu: reduced resolution and frame subsample, < 1 h on a 2-core CPU; paper: GPU scale")
+    p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
+    p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded")
+    p.add_argument("--root", default=None, help="KITTI odometry root (with --dataset kitti)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--out", default=None, help="run folder (default: ~/.cache/viobench/runs/<model>)")
+    p.add_argument("--train-corruption", default=None,
+                   help="comma-separated corruption strings, one drawn per training sample "
+                        "(e.g. none,imu_noise,blur; default: the recipe's)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 leaves torch's default)")
+    p.add_argument("--no-install", action="store_true",
+                   help="do not copy the final weights into the weights directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train)
+
+    a = subparsers.add_parser("ablation", help="train the missing ablation variants and write the ablation table")
+    a.add_argument("--recipe", choices=_recipe_choices(), default="cpu")
+    a.add_argument("--epochs", type=int, default=None)
+    a.add_argument("--out", default="results-ablation", help="results store + report (default ./results-ablation)")
+    a.add_argument("--train-out", default=None, help="parent of the training run folders (default: the cache)")
+    a.add_argument("--sequences", default=None, help="test sequences (default 04,07,10)")
+    a.add_argument("--frames", default=None, help="START:STOP frame range of every cell (quick runs)")
+    a.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded")
+    a.add_argument("--root", default=None)
+    a.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    a.add_argument("--threads", type=int, default=1)
+    a.add_argument("--jobs", type=int, default=1, help="worker processes for the runs")
+    a.add_argument("--quiet", action="store_true")
+    a.set_defaults(func=_ablation)
