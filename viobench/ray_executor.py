@@ -32,8 +32,10 @@ An exception escaping a task (a bug, not a model failure, which `run_cell` recor
 record (`ExecutorError`). Ctrl-C (or any exception in the consumer) cancels the tasks in flight; the store
 keeps every record already written whole, so rerunning the command submits only the missing cells.
 
-Records name the executor in `timing["executor"]` ("ray"); `timing` is not compared between executors
-(`viobench.runner.comparable_record`).
+Versions: a worker whose viobench version differs from the driver's fails its cells (`VersionMismatch`);
+`versions.git_commit` is the driver's (the code that defined the grid; worker nodes often have no git
+checkout), `python` and `numpy` the worker's own. Records name the executor in `timing["executor"]`
+("ray"); `timing` and `created` are not compared between executors (`viobench.runner.comparable_record`).
 """
 
 from __future__ import annotations
@@ -91,12 +93,21 @@ def _ensure_data(cell) -> str | None:
     return None
 
 
-def ray_run_task(task, entries: dict) -> list[ResultRecord]:
-    """The body of one Ray task: install the model entries, prepare data, run the task (no store writes)."""
+def ray_run_task(task, shipped: dict) -> list[ResultRecord]:
+    """The body of one Ray task: install the driver's model entries and code version, prepare data, run the
+    task (no store writes)."""
+    import viobench
+    from viobench import runner
     from viobench.runner import _worker_init, run_task, task_failed_records
 
     _worker_init()
-    _install_entries(entries)
+    drv = shipped["versions"]
+    if drv.get("viobench") != viobench.__version__:
+        return task_failed_records(task, f"this Ray worker has viobench {viobench.__version__}, the driver "
+                                         f"{drv.get('viobench')}: install the same version on every node",
+                                   "VersionMismatch")
+    runner._GIT = drv.get("git_commit") or runner._GIT  # the records name the driver's code
+    _install_entries(shipped["entries"])
     for cell in task.cells:
         reason = _ensure_data(cell)
         if reason is not None:
@@ -189,7 +200,9 @@ class RayExecutor:
             for c in t.cells:
                 if c.model not in entries:
                     entries[c.model] = get_model_entry(c.model)
-        entries_ref = ray.put(entries)
+        from viobench.runner import versions
+
+        entries_ref = ray.put({"entries": entries, "versions": versions()})
         options: dict[str, dict] = {}
         for name, e in entries.items():
             with warnings.catch_warnings():

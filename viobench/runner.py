@@ -415,6 +415,9 @@ def _frame_range(cell: Cell, n: int) -> tuple[int, int]:
     return start, stop
 
 
+SOURCE_OF = {"embedded": "embedded-rendered", "kitti": "kitti"}  # what a record names as its dataset source
+
+
 def _base_record(cell: Cell) -> ResultRecord:
     return ResultRecord(
         cell_hash=cell.hash, cell_id=cell.cell_id, cell=cell.key(),
@@ -422,7 +425,8 @@ def _base_record(cell: Cell) -> ResultRecord:
                "requires": [], "source": None},
         corruption={"spec": cell.corruption, "severity": cell.severity, "params": cell.corruption_params,
                     "seed": cell.seed, "applied": None},
-        dataset={"source": cell.dataset, "sequence": cell.sequence, "checksum": cell.checksum, "root": cell.root,
+        dataset={"source": SOURCE_OF.get(cell.dataset, cell.dataset), "sequence": cell.sequence,
+                 "checksum": cell.checksum, "root": cell.root,
                  "frames": None if cell.frames is None else list(cell.frames), "n_frames": None},
         env={"stereo": cell.stereo, "image_size": None if cell.image_size is None else list(cell.image_size),
              "imu_window": cell.imu_window},
