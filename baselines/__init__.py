@@ -11,9 +11,14 @@ Learned (need trained weights: `viobench train --model M`; torch loads only when
 - the peers `deepvo`, `selectfusion-soft`, `selectfusion-hard` (`viobench.baselines.learned_peers`).
 """
 
-from viobench.baselines import imu_only, stereo_vo, ukf_vio  # noqa: F401  (register the models)
-from viobench.baselines import proposed  # noqa: F401  (torch-free: registers proposed and its variants)
+from viobench.baselines import (  # noqa: F401  (register the models)
+    imu_only,
+    proposed,
+    stereo_vo,
+    ukf_vio,
+)
 from viobench.baselines.episode import run_episode
+
 from viobench.registry import register_model
 
 __all__ = ["run_episode"]
@@ -27,7 +32,9 @@ _PEERS = {
 
 def _peer_factory(name: str):
     def make(**cfg):
-        from viobench.baselines.learned_peers import PeerVio  # torch loads here, not on import
+        from viobench.baselines.learned_peers import (
+            PeerVio,  # torch loads here, not on import
+        )
 
         return PeerVio(model=name, **cfg)
 

@@ -21,7 +21,8 @@ Temporal context: the networks run over windows of `seq_len` consecutive frame p
 state, in training and at test time alike (`PeerVio` keeps the last `seq_len` pairs' features and reports
 the window's last output), so a test sequence of any length sees exactly the training distribution.
 
-The runtime models (`PeerVio`) report no covariance: neither paper predicts one.
+The runtime models (`PeerVio`) report no covariance: neither paper predicts one. They have no filter and no
+notion of an omitted frame: an omitted image reaches the network as the env gives it (all zeros).
 """
 
 from __future__ import annotations
@@ -35,11 +36,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-
 from viobench.baselines.proposed_config import ProposedConfig
 from viobench.baselines.proposed_model import MultiscaleCNN
 
-__all__ = ["PeerConfig", "PEER_MODELS", "DeepVONet", "SelectFusionNet", "build_peer", "peer_loss", "PeerVio"]
+__all__ = ["PEER_MODELS", "DeepVONet", "PeerConfig", "PeerVio", "SelectFusionNet", "build_peer", "peer_loss"]
 
 KINDS = ("deepvo", "selectfusion")
 MASKS = ("none", "soft", "hard")
@@ -90,7 +90,7 @@ class PeerConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PeerConfig":
+    def from_dict(cls, d: dict[str, Any]) -> PeerConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -98,7 +98,7 @@ class PeerConfig:
         return cls(**d)
 
     @classmethod
-    def for_model(cls, name: str, **overrides: Any) -> "PeerConfig":
+    def for_model(cls, name: str, **overrides: Any) -> PeerConfig:
         kind, mask = PEER_MODELS[name]
         return cls(kind=kind, mask=mask, name=name, **overrides)
 
@@ -256,8 +256,9 @@ class PeerVio:
 
     @torch.no_grad()
     def step(self, obs: dict):
-        from viobench.registry import Estimate
         from viobench.baselines.proposed_loss import prediction_to_pose_vec
+
+        from viobench.registry import Estimate
 
         img = self._prep(obs["image"], self.size)
         self.frames.append(img)

@@ -36,8 +36,8 @@ model is reset.
 from __future__ import annotations
 
 import numpy as np
-
 from viobench.baselines.training import LEARNED_MODELS, find_weights, prepare_image
+
 from viobench.registry import Estimate, SequenceInfo, register_model
 
 PROPOSED_MODELS = {k: v[1] for k, v in LEARNED_MODELS.items() if v[0] == "proposed"}
@@ -70,7 +70,6 @@ class ProposedVio:
     # ----------------------------------------------------------------- setup
     def _load(self) -> None:
         import torch
-
         from viobench.baselines.training import load_weights
 
         if self.threads:
@@ -91,7 +90,6 @@ class ProposedVio:
             raise ValueError(f"{self.model_name} needs IMU, which sequence {info.name} does not have")
         self.n = self.mc_samples or int(self.cfg.mc_samples)
         self.size = (int(self.cfg.image_width), int(self.cfg.image_height))
-        self.gen = torch.Generator(device="cpu").manual_seed(int(seed))
         torch.manual_seed(int(seed))  # dropout masks: reproducible per episode seed
         self.ops = RotationStateOps(6, rotvec_blocks=[3])
         self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
@@ -118,8 +116,8 @@ class ProposedVio:
         """N samples of (translation, Euler, s_t, s_r) -> mean pose (6,), variance (6,) = epistemic +
         aleatoric (floored), and the epistemic part alone (6,)."""
         from scipy.spatial.transform import Rotation
-
         from viobench.baselines.proposed_loss import euler_to_rotvec
+
         from viobench.ukf_ops import rotation_mean
 
         rv = euler_to_rotvec(r.double(), self.cfg.euler_seq).cpu().numpy()

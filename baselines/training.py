@@ -28,12 +28,12 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -206,7 +206,7 @@ class Recipe:
     checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
-    def replace(self, **kw) -> "Recipe":
+    def replace(self, **kw) -> Recipe:
         kw = {k: v for k, v in kw.items() if v is not None}
         if "sequences" in kw:
             kw["sequences"] = tuple(kw["sequences"])
@@ -361,7 +361,6 @@ class _Adapter:
     def predict(self, batch: dict, device) -> np.ndarray:
         """(B, 6) relative pose (translation, rotation vector) of each window's last pair, eval mode."""
         import torch
-
         from viobench.baselines.proposed_loss import prediction_to_pose_vec
 
         images, imu, mask, _ = self.tensors(batch, device)
@@ -387,23 +386,17 @@ def validate(adapter: _Adapter, data: TrainingData, recipe: Recipe, device, batc
     for name in data.seqs:
         n = data.length(name)
         _, (v0, v1) = split_frames(n, recipe.val_fraction, L, recipe.val_frames)
-        rel = []
         ks = list(range(v0 + 1, v1))
-        for i in range(0, len(ks), batch_size):
-            ws = [data.window(name, k, "none", 0, length=min(L, k - v0)) for k in ks[i:i + batch_size]]
-            # windows at the segment start are shorter: group by length
-            for length in sorted({w["imu"].shape[0] for w in ws}):
-                grp = [w for w in ws if w["imu"].shape[0] == length]
-                rel.append((length, adapter.predict(_collate(grp), device)))
-        rel_arr = np.concatenate([r for _, r in rel]) if rel else np.zeros((0, 6))
-        # restore frame order (groups were contiguous by length within each batch)
-        order = []
+        rel = np.zeros((len(ks), 6))
         for i in range(0, len(ks), batch_size):
             chunk = ks[i:i + batch_size]
-            lens = [min(L, k - v0) for k in chunk]
-            for length in sorted(set(lens)):
-                order += [k for k, ln in zip(chunk, lens) if ln == length]
-        rel_sorted = rel_arr[np.argsort(np.asarray(order))] if len(order) else rel_arr
+            ws = {k: data.window(name, k, "none", 0, length=min(L, k - v0)) for k in chunk}
+            for length in sorted({min(L, k - v0) for k in chunk}):  # the segment's first windows are shorter
+                group = [k for k in chunk if min(L, k - v0) == length]
+                pred = adapter.predict(_collate([ws[k] for k in group]), device)
+                for k, r in zip(group, pred):
+                    rel[k - v0 - 1] = r
+        rel_sorted = rel
         est = integrate_relative(vec_to_pose(rel_sorted).reshape(-1, 4, 4))
         P = np.asarray(data.seqs[name].poses, dtype=np.float64)[v0:v1]
         gt = invert(P[0]) @ P

@@ -10,14 +10,20 @@ renamed.
 from __future__ import annotations
 
 import datetime as _dt
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from viobench.leaderboard.build import DEFAULT_REFERENCE, Board, build_boards, to_markdown
+from viobench.leaderboard.build import (
+    DEFAULT_REFERENCE,
+    Board,
+    build_boards,
+    to_markdown,
+)
 from viobench.leaderboard.records import load_sources
 from viobench.leaderboard.reference import RefTable, load_reference
+
+from viobench import atomic
 
 DEFAULT_OUT = "leaderboard_out"
 
@@ -34,14 +40,7 @@ class Site:
 
 
 def _write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic.write_bytes(path, data)
 
 
 def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Path = DEFAULT_OUT,

@@ -9,10 +9,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from viobench.baselines import training as T  # noqa: E402
-from viobench.baselines.learned_peers import PeerConfig, build_peer  # noqa: E402
-from viobench.baselines.proposed_model import MultiscaleCNN  # noqa: E402
-from viobench.runner import make_cells, run_cell  # noqa: E402
+from viobench.baselines import training as T
+from viobench.baselines.learned_peers import PeerConfig, build_peer
+from viobench.baselines.proposed_model import MultiscaleCNN
+
+from viobench.runner import make_cells, run_cell
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
 TINY = {"image_height": 32, "image_width": 96}

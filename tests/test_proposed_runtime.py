@@ -11,8 +11,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from viobench.baselines import training as T  # noqa: E402
-from viobench.runner import make_cells, run_cell  # noqa: E402
+from viobench.baselines import training as T
+
+from viobench.runner import make_cells, run_cell
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
 TINY = {"image_height": 32, "image_width": 96}
@@ -39,6 +40,7 @@ def _cell(model, cfg, corruption="none", frames=(0, 20)):
 
 def _episode(model_name, cfg, corruption="none", stop=20):
     from viobench.baselines.episode import run_episode
+
     from viobench.data.odometry import load_sequence
     from viobench.env import make_kitti_env
     from viobench.registry import create_model

@@ -11,7 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from viobench.baselines import training as T  # noqa: E402
+from viobench.baselines import training as T
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
 TINY = {"image_height": 32, "image_width": 96}
@@ -62,7 +62,7 @@ def test_tiny_training_lowers_loss(tmp_path):
     assert losses[-1] < losses[0], losses
     val = s["history"][-1]["val"]["mean"]
     assert np.isfinite(val["ate_trans_m"]) and np.isfinite(val["rpe_trans_m"])
-    net, meta = T.load_weights(s["weights"], "proposed")
+    _, meta = T.load_weights(s["weights"], "proposed")
     assert meta["recipe"]["name"] == "tiny" and meta["config"]["image_height"] == 32
     assert (tmp_path / "run" / "metrics.json").is_file() and (tmp_path / "run" / "train_log.txt").is_file()
 

@@ -197,26 +197,11 @@ def add_parser(subparsers) -> None:
     ls.set_defaults(func=_list)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="viobench")
-    add_parser(ap.add_subparsers(dest="command", required=True))
-    return ap
-
-
 def main(argv: list[str] | None = None) -> int:
-    """`python -m viobench.cli_run run ...`: the same commands without the rest of the CLI."""
-    from viobench.store import StoreError
+    """`python -m viobench.cli_run run ...`: the same as `viobench run ...`."""
+    from viobench.cli import main as cli_main
 
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, KeyError, OSError, StoreError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"viobench: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("viobench: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
+    return cli_main(argv)
 
 
 if __name__ == "__main__":

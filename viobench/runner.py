@@ -44,10 +44,12 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence as Seq, runtime_checkable
+from typing import Any, Callable, Iterable, Iterator, Protocol, runtime_checkable
+from typing import Sequence as Seq
 
 import numpy as np
 
+from viobench import atomic
 from viobench.results import ResultRecord, jsonable, now_iso
 from viobench.trajectory_io import kitti_text, tum_text
 
@@ -680,14 +682,7 @@ def write_artifacts(out: str | Path, rec: ResultRecord) -> None:
     """Write a record's artifacts (trajectory files, plot) under `out`, atomically, and forget them."""
     out = Path(out)
     for rel, data in rec.artifacts.items():
-        p = out / rel
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
+        atomic.write_bytes(out / rel, data)
     rec.artifacts = {}
 
 

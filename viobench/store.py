@@ -24,6 +24,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
+from viobench import atomic
 from viobench.results import RecordError, ResultRecord, read_record
 
 DB_NAME = "results.sqlite"
@@ -152,17 +153,7 @@ class ResultStore:
     def add(self, record: ResultRecord) -> Path:
         """Store a record: its JSON atomically, then its index row. Replaces a record of the same cell hash."""
         text = record.to_json()  # fails before anything is written if the record cannot be serialised
-        path = self.record_path(record.cell_id)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "w", encoding="utf-8") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        path = atomic.write_text(self.record_path(record.cell_id), text)
         self._index(record, path)
         return path
 

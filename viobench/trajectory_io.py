@@ -24,12 +24,12 @@ the checks ground truth passes.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from viobench import atomic
 from viobench.data.errors import DataError
 from viobench.data.odometry import ORTHONORMAL_TOL, read_poses
 from viobench.data.text import read_rows, read_text
@@ -71,19 +71,7 @@ def tum_text(times, poses) -> str:
 
 def write_atomic_text(path: str | Path, text: str) -> Path:
     """Write `text` to a temporary file beside `path`, fsync it, and rename it over `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return atomic.write_text(path, text)
 
 
 def write_kitti(path: str | Path, poses) -> Path:

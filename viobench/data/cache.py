@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import scipy.io
 
+from viobench import atomic
 from viobench.data import embedded
 from viobench.geometry import kitti_rows_to_poses
 
@@ -60,15 +61,7 @@ def sha256_array(a: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write bytes to a temporary file beside `path`, then rename it over `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+write_atomic = atomic.write_bytes
 
 
 def _renderer_version() -> str:
