@@ -219,7 +219,7 @@ class Recipe:
 
 
 RECIPES = {
-    # ~40-50 min for `proposed` on 1 thread of a 2-core CPU at 96 x 320 (docs/TRAINING.md)
+    # `proposed`: 915 s measured on 1 thread of a shared 2-core CPU at 96 x 320 (docs/models/proposed.md)
     "cpu": Recipe(),
     # paper scale, for a GPU: every pair every epoch, the paper's added-noise training, native-ish size
     "paper": Recipe(name="paper", epochs=60, batch_size=32, lr=1e-4, pairs_per_epoch=None, val_frames=None,

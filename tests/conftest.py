@@ -13,6 +13,8 @@ DATA = Path(__file__).parent / "data"
 # Tests never touch the user's real cache: the embedded dataset renders into a temporary root, once.
 _CACHE = Path(tempfile.mkdtemp(prefix="viobench-test-cache-"))
 os.environ["VIOBENCH_DATA"] = str(_CACHE)
+# ... nor the user's trained weights: learned models find none unless a test gives them some.
+os.environ["VIOBENCH_WEIGHTS"] = str(_CACHE / "weights")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 

@@ -74,6 +74,13 @@ def _run(args: argparse.Namespace) -> int:
     else:
         executor = _executor(args)
 
+    from viobench.baselines.training import preflight
+
+    untrained = preflight(_csv(args.model), _config(args.config))
+    if untrained:  # before any data is prepared: every cell of these models would fail
+        for msg in untrained:
+            print(f"viobench: error: {msg}", file=sys.stderr)
+        return 2
     seeds = []
     for s in _csv(args.seeds) or ["0"]:
         try:
