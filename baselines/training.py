@@ -24,7 +24,6 @@ its weights lookup.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -36,6 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from viobench.atomic import write_bytes as _atomic_write_bytes
+from viobench.data.cache import sha256_file as _sha256
 
 FORMAT = "viobench-weights/1"
 CKPT_FORMAT = "viobench-checkpoint/1"
@@ -409,24 +411,6 @@ def validate(adapter: _Adapter, data: TrainingData, recipe: Recipe, device, batc
 
 
 # ===================================================================== files
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _atomic_torch_save(obj, path: Path) -> None:
     import io
 
