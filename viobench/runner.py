@@ -1,4 +1,5 @@
-"""The benchmark grid: cells (model x corruption x severity x sequence x seed), how one runs, and executors.
+"""How one grid cell runs (`run_cell`), and the runner's public API (cells from `viobench.cells`, executors and
+`run_grid` from `viobench.grid`, re-exported here).
 
     cells = make_cells(models=["stereo-vo"], corruptions=["none", "all"], sequences=["04", "07", "10"])
     summary = run_grid(cells, "results/", LocalExecutor(jobs=4))
@@ -31,272 +32,35 @@ driver writes before the record (so a distributed backend only has to ship recor
 
 from __future__ import annotations
 
-import hashlib
 import io
-import json
-import os
 import platform
 import re
 import subprocess
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Protocol, runtime_checkable
+from typing import Any, Callable
 from typing import Sequence as Seq
 
 import numpy as np
 
 from viobench import atomic
-from viobench.results import ResultRecord, jsonable, now_iso
+from viobench.cells import (  # noqa: F401  (the runner's public API includes the cells)
+    CELL_HASH_VERSION,
+    DATASETS,
+    EVERY,
+    Cell,
+    canonical_json,
+    dataset_checksum,
+    expand_corruptions,
+    make_cells,
+    parse_frames,
+    parse_severity,
+    sha256_hex,
+)
+from viobench.results import ResultRecord, now_iso
 from viobench.trajectory_io import kitti_text, tum_text
-
-CELL_HASH_VERSION = 1
-DATASETS = ("embedded", "kitti")
-EVERY = "every"  # --corruption every: none, each single built-in corruption, all
-
-
-# ===================================================================== cells
-def canonical_json(obj: Any) -> str:
-    return json.dumps(jsonable(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
-
-
-def sha256_hex(obj: Any) -> str:
-    return hashlib.sha256(canonical_json(obj).encode("utf-8")).hexdigest()
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.+@-]+", "-", str(text)).strip("-") or "x"
-
-
-@dataclass(frozen=True, eq=False)
-class Cell:
-    """One point of the grid. `model_config` is the full configuration (registry defaults included)."""
-
-    model: str
-    sequence: str
-    corruption: str = "none"
-    severity: int | None = None  # 1..5; None = the paper's setting
-    seed: int = 0
-    model_config: dict[str, Any] = field(default_factory=dict)
-    corruption_params: dict[str, dict[str, Any]] | None = None
-    dataset: str = "embedded"  # "embedded" or "kitti"
-    root: str | None = None  # data root (None: the embedded cache); not hashed
-    raw_root: str | None = None  # KITTI raw root for IMU; not hashed
-    checksum: str = ""  # the dataset's checksum (manifest) or fingerprint, see dataset_checksum
-    frames: tuple[int, int | None] | None = None  # (start, stop); None = the whole sequence
-    stereo: bool = False
-    image_size: tuple[int, int] | None = None
-    imu_window: int = 11
-    alignment: str = "se3"
-
-    def key(self) -> dict[str, Any]:
-        """The canonical configuration the cell hash is taken over (plain JSON)."""
-        return jsonable({
-            "v": CELL_HASH_VERSION,
-            "model": {"name": self.model, "config": self.model_config},
-            "corruption": {"spec": self.corruption, "severity": self.severity, "params": self.corruption_params},
-            "sequence": self.sequence, "seed": int(self.seed),
-            "dataset": {"source": self.dataset, "checksum": self.checksum},
-            "frames": None if self.frames is None else list(self.frames),
-            "env": {"stereo": bool(self.stereo), "image_size": None if self.image_size is None else list(self.image_size),
-                    "imu_window": int(self.imu_window)},
-            "alignment": self.alignment,
-        })
-
-    @property
-    def hash(self) -> str:
-        h = self.__dict__.get("_hash")
-        if h is None:
-            h = sha256_hex(self.key())
-            object.__setattr__(self, "_hash", h)
-        return h
-
-    @property
-    def model_config_hash(self) -> str:
-        return sha256_hex({"name": self.model, "config": self.model_config})
-
-    @property
-    def cell_id(self) -> str:
-        sev = "paper" if self.severity is None else f"sev{self.severity}"
-        fr = "" if self.frames is None else f"_f{self.frames[0]}-{'' if self.frames[1] is None else self.frames[1]}"
-        return (f"{_slug(self.model)}_{_slug(self.corruption)}_{sev}_{_slug(self.sequence)}{fr}_"
-                f"s{self.seed}_{self.hash[:10]}")
-
-    def label(self) -> str:
-        sev = "" if self.severity is None else f"@{self.severity}"
-        return f"{self.model} {self.corruption}{sev} {self.sequence} seed {self.seed}"
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, Cell) and other.hash == self.hash
-
-    def __hash__(self) -> int:
-        return hash(self.hash)
-
-
-def parse_frames(text: str | None) -> tuple[int, int | None] | None:
-    """'START:STOP' (either may be empty) -> (start, stop or None); None or '' or ':' -> None."""
-    if text is None or text.strip() in ("", ":"):
-        return None
-    a, sep, b = text.strip().partition(":")
-    if not sep:
-        raise ValueError(f"--frames must be START:STOP (e.g. 0:100, 100:), got {text!r}")
-    try:
-        start = int(a) if a.strip() else 0
-        stop = int(b) if b.strip() else None
-    except ValueError:
-        raise ValueError(f"--frames must be START:STOP with integers, got {text!r}") from None
-    if start < 0 or (stop is not None and stop <= start + 1):
-        raise ValueError(f"--frames {text!r}: need 0 <= START and STOP > START + 1 (at least 2 frames)")
-    return start, stop
-
-
-def expand_corruptions(specs: Iterable[str]) -> list[str]:
-    """Corruption strings of the grid: each is validated; 'every' expands to none, each built-in, all."""
-    from viobench.corruptions import ALL_ORDER, parse_corruption
-
-    out: list[str] = []
-    for s in specs:
-        s = s.strip()
-        if not s:
-            continue
-        names = ["none", *ALL_ORDER, "all"] if s == EVERY else [s]
-        for n in names:
-            parse_corruption(n)  # a clear error for unknown names
-            if n not in out:
-                out.append(n)
-    return out or ["none"]
-
-
-def parse_severity(v: int | str | None) -> int | None:
-    if v is None or v == "" or v == "paper":
-        return None
-    try:
-        s = int(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"severity must be 1..5 or 'paper', got {v!r}") from None
-    if s not in (1, 2, 3, 4, 5):
-        raise ValueError(f"severity must be 1..5 or 'paper', got {v!r}")
-    return s
-
-
-def dataset_checksum(dataset: str, root: str | Path | None, sequence: str) -> str:
-    """The checksum of a sequence's data: the manifest's when it has one (the embedded dataset always does),
-    else `fingerprint:<sha256>` over times.txt, calib files, the pose file, the IMU .mat and the names and
-    sizes of the image files (cheap: it reads no image)."""
-    from viobench.data import cache
-    from viobench.data.odometry import read_manifest
-
-    root = Path(cache.default_root() if root is None else root).expanduser()
-    seq_dir = root / "sequences" / sequence
-    _, checksum = read_manifest(seq_dir / "manifest.json")
-    if checksum:
-        return checksum
-    h = hashlib.sha256()
-    for rel in (f"sequences/{sequence}/times.txt", f"sequences/{sequence}/calib.txt",
-                f"sequences/{sequence}/calib_imu.txt", f"poses/{sequence}.txt", f"imus/{sequence}.mat"):
-        p = root / rel
-        h.update(rel.encode())
-        h.update(cache.sha256_file(p).encode() if p.is_file() else b"-")
-    for d in sorted(seq_dir.glob("image_*")):
-        if d.is_dir():
-            for f in sorted(d.iterdir()):
-                h.update(f"{d.name}/{f.name}:{f.stat().st_size}".encode())
-    return "fingerprint:" + h.hexdigest()
-
-
-def _prepare_dataset(dataset: str, root: str | None, sequences: list[str], progress: bool) -> list[str]:
-    from viobench.data import cache, embedded
-    from viobench.data.errors import DataError
-    from viobench.data.odometry import list_sequences
-
-    if dataset == "embedded":
-        names = embedded.resolve_names(",".join(sequences)) if sequences else list(embedded.SPLITS["test"])
-        r = Path(root).expanduser() if root else cache.default_root()
-        for n in names:
-            if not cache.is_prepared(r, n):
-                res = cache.prepare_sequence(n, r, progress=progress)
-                if res.status == "skipped":
-                    raise DataError(r, res.message)
-        return names
-    if dataset == "kitti":
-        if not root:
-            raise ValueError("--dataset kitti needs --root (a KITTI odometry root)")
-        have = list_sequences(root)
-        names = [f"{int(s):02d}" if s.isdigit() and len(s) <= 2 else s for s in sequences] or have
-        missing = [n for n in names if n not in have]
-        if missing:
-            raise ValueError(f"{root}: no sequence {', '.join(missing)}; found {', '.join(have) or 'none'}")
-        return names
-    raise ValueError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
-
-
-def _severities(spec: str, sevs: list[int | None], params: dict | None) -> list[int | None]:
-    """The distinct severities of one corruption string: a level that gives the same configs as the paper's
-    setting is the paper's (None); 'none' has no severity."""
-    from viobench.corruptions import build_configs
-
-    if spec == "none":
-        return [None]
-    paper = build_configs(spec, None, params)
-    out: list[int | None] = []
-    for s in sevs:
-        s = None if s is not None and build_configs(spec, s, params) == paper else s
-        if s not in out:
-            out.append(s)
-    return out
-
-
-def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), severities: Iterable = (None,),
-               sequences: Iterable[str] = (), seeds: Iterable[int] = (0,), *, dataset: str = "embedded",
-               root: str | Path | None = None, raw_root: str | Path | None = None,
-               model_config: dict[str, Any] | None = None, corruption_params: dict | None = None,
-               frames: tuple[int, int | None] | str | None = None, image_size: tuple[int, int] | None = None,
-               imu_window: int = 11, alignment: str = "se3", progress: bool = True) -> list[Cell]:
-    """The grid model x corruption x severity x sequence x seed, validated, with dataset checksums.
-
-    Defaults: the paper's test split (04, 07, 10) of the embedded dataset (rendered now if needed), seed 0,
-    the paper's severity. 'none' runs once whatever the severities, and a severity giving the same
-    configuration as the paper's setting is recorded as the paper's (None). A model that `requires` stereo gets
-    stereo observations.
-    """
-    from viobench.alignment import ALIGNMENTS
-    from viobench.registry import get_model_entry
-
-    if alignment not in ALIGNMENTS:
-        raise ValueError(f"unknown alignment {alignment!r}; one of {', '.join(ALIGNMENTS)}")
-    entries = [get_model_entry(m) for m in models]
-    if not entries:
-        raise ValueError("no model given")
-    corrs = expand_corruptions(corruptions)
-    sevs = list(dict.fromkeys(parse_severity(s) for s in severities)) or [None]
-    seed_list = [int(s) for s in seeds] or [0]
-    if any(s < 0 for s in seed_list):
-        raise ValueError(f"seeds must be non-negative, got {seed_list}")
-    if isinstance(frames, str):
-        frames = parse_frames(frames)
-    root_s = None if root is None else str(Path(root).expanduser().resolve())
-    names = _prepare_dataset(dataset, root_s, list(sequences), progress)
-    sums = {n: dataset_checksum(dataset, root_s, n) for n in names}
-    cells: list[Cell] = []
-    for e in entries:
-        cfg = jsonable({**e.defaults, **(model_config or {})})
-        for c in corrs:
-            for sev in _severities(c, sevs, corruption_params):
-                for n in names:
-                    for seed in seed_list:
-                        cell = Cell(model=e.name, sequence=n, corruption=c, severity=sev, seed=seed,
-                                    model_config=cfg, corruption_params=corruption_params, dataset=dataset,
-                                    root=root_s, raw_root=None if raw_root is None else str(raw_root),
-                                    checksum=sums[n], frames=None if frames is None else tuple(frames),
-                                    stereo="stereo" in e.requires,
-                                    image_size=None if image_size is None else tuple(image_size),
-                                    imu_window=int(imu_window), alignment=alignment)
-                        if cell not in cells:
-                            cells.append(cell)
-    return cells
 
 
 # ===================================================================== one cell
@@ -708,222 +472,16 @@ def comparable_record(rec: ResultRecord) -> dict[str, Any]:
     return d
 
 
-# ===================================================================== executors
-@dataclass(frozen=True)
-class CellTask:
-    """What an executor runs: a cell, and whether to draw its trajectory plot.
 
-    The other kind of task is `viobench.batching.BatchTask` (several cells stepped together through one
-    batch-capable model); both have `cells` and `key`, and `run_task(task)` runs either."""
-
-    cell: Cell
-    plot: bool = False
-
-    @property
-    def cells(self) -> tuple[Cell, ...]:
-        return (self.cell,)
-
-    @property
-    def key(self) -> str:
-        return self.cell.hash
+# The executors and the grid driver live in `viobench.grid` (which imports this module); they are reachable
+# from here too, loaded on first use (PEP 562), so importing either module first works.
+_GRID_NAMES = frozenset({"CellTask", "Executor", "GridSummary", "LocalExecutor", "_worker_init", "execute_task",
+                         "run_grid", "run_task", "task_failed_records"})
 
 
-def execute_task(task: CellTask) -> ResultRecord:
-    """Run one task in a worker: the record, with its files as artifacts (the worker writes nothing)."""
-    return run_cell(task.cell, None, plot=task.plot)
+def __getattr__(name: str):
+    if name in _GRID_NAMES:
+        from viobench import grid
 
-
-def run_task(task) -> list[ResultRecord]:
-    """Run a `CellTask` or a `BatchTask` in a worker: its records (one per cell), with artifacts."""
-    if isinstance(task, CellTask):
-        return [execute_task(task)]
-    return list(task.execute())
-
-
-def task_failed_records(task, reason: str, error_type: str | None = None) -> list[ResultRecord]:
-    """Failed records for every cell of a task that produced none (its worker died)."""
-    return [failed_record(c, reason, error_type) for c in task.cells]
-
-
-def _worker_init() -> None:
-    """One thread per worker process for OpenCV and BLAS: the pool already uses the cores."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    try:
-        import cv2
-
-        cv2.setNumThreads(1)
-    except ImportError:
-        pass
-
-
-@runtime_checkable
-class Executor(Protocol):
-    """Runs tasks and yields one record per cell as they complete (any order). A task is a `CellTask` or a
-    `viobench.batching.BatchTask` (`task.cells`, `task.key`; `run_task(task)` gives its records). It must turn
-    its own infrastructure failures (a worker that died) into failed records (`task_failed_records`) rather
-    than raise, and must not write the store: the driver does. `close()` releases workers (also after
-    Ctrl-C). Implementations: `LocalExecutor`, `viobench.ray_executor.RayExecutor`."""
-
-    def run(self, tasks: Seq[CellTask]) -> Iterator[ResultRecord]: ...
-
-    def close(self) -> None: ...
-
-
-class LocalExecutor:
-    """In this process when `jobs == 1`, else a `ProcessPoolExecutor` of `jobs` workers (0: one per CPU).
-
-    A worker that dies (killed, out of memory) breaks the pool: the pool is rebuilt and the unfinished cells
-    resubmitted; a cell caught in `max_worker_deaths` breaks is run once more alone, and gets a failed record
-    if its worker dies then too (so a crashing cell cannot fail its neighbours). `jobs == 1` runs in this
-    process: a crash there ends the grid (stored records stay).
-    """
-
-    def __init__(self, jobs: int = 1, max_worker_deaths: int = 2):
-        jobs = int(jobs)
-        if jobs < 0:
-            raise ValueError(f"jobs must be >= 0, got {jobs}")
-        self.jobs = jobs or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-        self.max_worker_deaths = max_worker_deaths
-        self._pool: ProcessPoolExecutor | None = None
-
-    def _new_pool(self, n: int) -> ProcessPoolExecutor:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
-
-    def run(self, tasks: Seq[CellTask]) -> Iterator[ResultRecord]:
-        tasks = list(tasks)
-        if not tasks:
-            return
-        if self.jobs == 1 or len(tasks) == 1:
-            for t in tasks:
-                yield from run_task(t)
-            return
-        deaths: dict[str, int] = {}
-        pending, isolated = list(tasks), []
-        while pending:
-            round_, pending = pending, []
-            for t, res in self._round(round_, min(self.jobs, len(round_))):
-                if res is not None:
-                    yield from res
-                    continue
-                h = t.key
-                deaths[h] = deaths.get(h, 0) + 1
-                (isolated if deaths[h] >= self.max_worker_deaths else pending).append(t)
-        for t in isolated:  # alone in a pool of one: a death now is this cell's own
-            for _, res in self._round([t], 1):
-                yield from res if res is not None else task_failed_records(
-                    t, f"the worker process running this cell died {deaths[t.key] + 1} times, the last "
-                       "time alone (killed, out of memory, or the model exited the process)", "WorkerDied")
-
-    def _round(self, tasks: list, workers: int) -> Iterator[tuple[Any, list[ResultRecord] | None]]:
-        """Run tasks in a new pool; yield (task, records), or (task, None) for a task whose worker died."""
-        self._pool = pool = self._new_pool(workers)
-        futures = {pool.submit(run_task, t): t for t in tasks}
-        broken = False
-        not_done = set(futures)
-        try:
-            while not_done:
-                done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    t = futures[fut]
-                    try:
-                        rec = fut.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        yield t, None
-                    except Exception as e:  # e.g. a record that would not unpickle
-                        yield t, task_failed_records(t, f"executor error: {_error_text(e)}", type(e).__name__)
-                    else:
-                        yield t, rec
-        except BaseException:  # Ctrl-C, or the consumer stopped: abandon the cells in flight at once
-            self._kill(pool)
-            raise
-        if self._pool is pool:
-            self._pool = None
-            pool.shutdown(wait=not broken, cancel_futures=True)
-
-    def _kill(self, pool: ProcessPoolExecutor) -> None:
-        if self._pool is pool:
-            self._pool = None
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:  # cells in flight are abandoned: they were not stored, a rerun redoes them
-            try:
-                p.terminate()
-            except Exception:
-                pass
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._kill(self._pool)
-
-
-# ===================================================================== the grid
-@dataclass
-class GridSummary:
-    """What `run_grid` did: records made this run, cells skipped as already stored, and store problems."""
-
-    out: Path
-    records: list[ResultRecord]
-    skipped: list[Cell]
-    problems: list[str]
-
-    @property
-    def failed(self) -> list[ResultRecord]:
-        return [r for r in self.records if not r.ok]
-
-
-def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None = None, *, progress: bool = True,
-             plot: bool = False, retry_failed: bool = False,
-             on_record: Callable[[ResultRecord], None] | None = None, batch: int = 1) -> GridSummary:
-    """Run every cell not yet stored under `out` (see module docstring); the driver alone writes the store.
-
-    A rerun skips stored cells (failed ones too, unless `retry_failed`), so an interrupted grid resumes
-    where it stopped. Ctrl-C stops the grid and leaves the store consistent (each record is stored whole or
-    not at all) and re-raises KeyboardInterrupt. `batch` > 1 steps up to that many cells of one
-    batch-capable model together (`viobench.batching`); the records are those of batch 1.
-    """
-    from tqdm import tqdm
-
-    from viobench.store import ResultStore
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    unique = list(dict.fromkeys(cells))
-    store = ResultStore(out)
-    executor = executor if executor is not None else LocalExecutor(1)
-    records: list[ResultRecord] = []
-    try:
-        stored = store.hashes(ok_only=retry_failed)
-        todo = [c for c in unique if c.hash not in stored]
-        skipped = [c for c in unique if c.hash in stored]
-        tqdm.monitor_interval = 0  # no monitor thread: workers are forked
-        bar = tqdm(total=len(todo), desc="viobench run", unit="cell", disable=not progress or not todo,
-                   dynamic_ncols=True)
-        n_failed = 0
-        try:
-            if batch > 1:
-                from viobench.batching import make_tasks
-
-                tasks = make_tasks(todo, batch, plot=plot)
-            else:
-                tasks = [CellTask(c, plot) for c in todo]
-            for rec in executor.run(tasks):
-                write_artifacts(out, rec)
-                store.add(rec)
-                records.append(rec)
-                n_failed += not rec.ok
-                bar.set_postfix_str(f"{rec.cell_id[:40]} {rec.status['state']}" +
-                                    (f", {n_failed} failed" if n_failed else ""), refresh=False)
-                bar.update(1)
-                if on_record is not None:
-                    on_record(rec)
-        finally:
-            bar.close()
-        return GridSummary(out, records, skipped, list(store.problems))
-    finally:
-        executor.close()
-        store.close()
+        return getattr(grid, name)
+    raise AttributeError(f"module 'viobench.runner' has no attribute {name!r}")
