@@ -20,10 +20,16 @@ noise and bias); it is a rough, documented model, not a calibrated one.
 from __future__ import annotations
 
 import numpy as np
-
-from viobench.baselines.inertial import (GRAVITY, gravity_from_accel, integrate, pieces, require_calibration,
-                                         window_samples)
+from viobench.baselines.inertial import (
+    GRAVITY,
+    gravity_from_accel,
+    integrate,
+    pieces,
+    require_calibration,
+    window_samples,
+)
 from viobench.baselines.stereo_vo import StereoTracker
+
 from viobench.registry import Estimate, SequenceInfo, register_model
 
 

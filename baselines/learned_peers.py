@@ -228,7 +228,7 @@ class PeerVio:
 
     def __init__(self, model: str = "deepvo", weights: str | None = None, device: str = "cpu",
                  threads: int | None = None):
-        from viobench.baselines.training import find_weights
+        from viobench.baselines.learned import find_weights
 
         if model not in PEER_MODELS:
             raise ValueError(f"unknown peer {model!r}; one of {sorted(PEER_MODELS)}")
@@ -238,7 +238,7 @@ class PeerVio:
         self.net: _PeerBase | None = None
 
     def reset(self, info, seed: int) -> None:
-        from viobench.baselines.training import load_weights, prepare_image
+        from viobench.baselines.learned import load_weights, prepare_image
 
         if self.threads:
             torch.set_num_threads(int(self.threads))

@@ -36,7 +36,7 @@ model is reset.
 from __future__ import annotations
 
 import numpy as np
-from viobench.baselines.training import LEARNED_MODELS, find_weights, prepare_image
+from viobench.baselines.learned import LEARNED_MODELS, find_weights, prepare_image
 
 from viobench.registry import Estimate, SequenceInfo, register_model
 
@@ -70,7 +70,7 @@ class ProposedVio:
     # ----------------------------------------------------------------- setup
     def _load(self) -> None:
         import torch
-        from viobench.baselines.training import load_weights
+        from viobench.baselines.learned import load_weights
 
         if self.threads:
             torch.set_num_threads(int(self.threads))

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-
 from viobench.baselines.proposed_config import EULER_SEQS, ProposedConfig
 
 _AXIS = {"x": 0, "y": 1, "z": 2}

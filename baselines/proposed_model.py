@@ -28,7 +28,6 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
-
 from viobench.baselines.proposed_config import ProposedConfig
 
 __all__ = ["DepthwiseSeparableConv", "MultiscaleBlock", "ResidualBlock", "MultiscaleCNN",

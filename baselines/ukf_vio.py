@@ -25,10 +25,18 @@ filter starts at the first window with IMU samples: g from the mean acceleromete
 from __future__ import annotations
 
 import numpy as np
-
-from viobench.baselines.inertial import (GRAVITY, gravity_from_accel, integrate, pieces, require_calibration,
-                                         so3_exp, so3_log, window_samples)
+from viobench.baselines.inertial import (
+    GRAVITY,
+    gravity_from_accel,
+    integrate,
+    pieces,
+    require_calibration,
+    so3_exp,
+    so3_log,
+    window_samples,
+)
 from viobench.baselines.stereo_vo import StereoTracker
+
 from viobench.geometry import make_pose, pose_to_vec, vec_to_pose
 from viobench.registry import Estimate, SequenceInfo, register_model
 from viobench.ukf import SigmaPoints, UKFNumericalError, UnscentedKalmanFilter

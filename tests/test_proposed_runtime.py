@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from viobench.baselines import learned as L
 from viobench.baselines import training as T
 
 from viobench.runner import make_cells, run_cell
@@ -104,7 +105,7 @@ def test_vision_only_and_concat_use_constant_velocity(weights):
 
 def test_untrained_fails_clearly(tmp_path, monkeypatch):
     monkeypatch.setenv("VIOBENCH_WEIGHTS", str(tmp_path))
-    monkeypatch.setattr(T, "PACKAGE_WEIGHTS", tmp_path / "none")
+    monkeypatch.setattr(L, "PACKAGE_WEIGHTS", tmp_path / "none")
     rec = run_cell(_cell("proposed", {}))
     assert not rec.ok and "viobench train --model proposed" in rec.status["reason"]
     rec = run_cell(_cell("proposed", {"weights": str(tmp_path / "missing.pt")}))

@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from viobench.baselines import learned as L
 from viobench.baselines import training as T
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
@@ -32,7 +33,7 @@ def tiny_train(model, out, **kw):
 @pytest.fixture(autouse=True)
 def _isolated_weights(tmp_path, monkeypatch):
     monkeypatch.setenv("VIOBENCH_WEIGHTS", str(tmp_path / "weights"))
-    monkeypatch.setattr(T, "PACKAGE_WEIGHTS", tmp_path / "no-package-weights")
+    monkeypatch.setattr(L, "PACKAGE_WEIGHTS", tmp_path / "no-package-weights")
 
 
 def test_split_keeps_validation_apart():

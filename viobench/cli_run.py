@@ -74,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
     else:
         executor = _executor(args)
 
-    from viobench.baselines.training import preflight
+    from viobench.baselines.learned import preflight
 
     untrained = preflight(_csv(args.model), _config(args.config))
     if untrained:  # before any data is prepared: every cell of these models would fail
