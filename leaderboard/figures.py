@@ -60,6 +60,10 @@ def corruption_bars(board: Board) -> Figure:
                     ax.text(xi, 0, " failed", rotation=90, ha="center", va="bottom", fontsize=7, color="red")
     ax1.set_xticks(np.arange(len(conds)), [condition_name(c) for c in conds], rotation=30, ha="right", fontsize=8)
     ax1.set_ylabel("ATE-trans (m), mean over sequences")
+    heights = [b.get_height() for b in ax1.patches if np.isfinite(b.get_height()) and b.get_height() > 0]
+    if heights and max(heights) / min(heights) > 100:  # models orders of magnitude apart: a log axis shows all
+        ax1.set_yscale("log")
+        ax1.set_ylabel("ATE-trans (m, log scale), mean over sequences")
     ax2.set_xticks(np.arange(len(corrs)), [condition_name(c) for c in corrs], rotation=30, ha="right", fontsize=8)
     ax2.set_ylabel("relative degradation vs clean (%)")
     ax2.axhline(0, color="black", lw=0.6)
