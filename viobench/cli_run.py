@@ -127,11 +127,12 @@ def _list(args: argparse.Namespace) -> int:
         names = list_models()
         if not names:
             print("no models registered")
+        width = max((len(n) for n in names), default=0)
         for n in names:
             e = get_model_entry(n)
             req = ",".join(e.requires) or "-"
             src = "" if e.source == "viobench" else f"  [{e.source}]"
-            print(f"{n:<20} requires {req:<12} {e.description}{src}")
+            print(f"{n:<{width}}  requires {req:<12} {e.description}{src}")
     elif what == "corruptions":
         from viobench.corruptions import ALL_ORDER, get_corruption, list_corruptions
 
