@@ -244,15 +244,8 @@ class ResultStore:
         added = 0
         for p in self._json_files():
             rel = p.relative_to(self.out).as_posix()
-            if rel in known:
-                continue
-            try:
-                rec = read_record(p)
-            except RecordError as e:
-                self._problem(f"skipped a record: {e}")
-                continue
-            self._index(rec, p)
-            added += 1
+            if rel not in known:
+                added += self._index_file(p)
         gone = [h for rel, h in known.items() if not (self.out / rel).is_file()]
         for h in gone:
             self._db.execute("DELETE FROM records WHERE cell_hash = ?", (h,))
@@ -270,11 +263,15 @@ class ResultStore:
         self.problems = []
         n = 0
         for p in self._json_files():
-            try:
-                rec = read_record(p)
-            except RecordError as e:
-                self._problem(f"skipped a record: {e}")
-                continue
-            self._index(rec, p)
-            n += 1
+            n += self._index_file(p)
         return n
+
+    def _index_file(self, p: Path) -> bool:
+        """Index one record file; a corrupt or foreign one is reported in `problems` and skipped."""
+        try:
+            rec = read_record(p)
+        except RecordError as e:
+            self._problem(f"skipped a record: {e}")
+            return False
+        self._index(rec, p)
+        return True

@@ -97,6 +97,13 @@ class _Atlas:
                 arr[m, n:] = arr[m, n - 1]
 
 
+
+def _expand_spans(lo: np.ndarray, cnt: np.ndarray, tot: int) -> tuple[np.ndarray, np.ndarray]:
+    """Primitive i covers columns lo[i] .. lo[i]+cnt[i]-1: (primitive index, column) of every covered column."""
+    rep = np.repeat(np.arange(len(lo)), cnt)
+    start = np.cumsum(cnt) - cnt
+    return rep, lo[rep] + (np.arange(tot) - start[rep])
+
 class Renderer:
     """Render grayscale frames of ``world`` for a pinhole camera ``K`` (3x3) of ``width`` x ``height``."""
 
@@ -145,7 +152,7 @@ class Renderer:
     def _hits(self, Cx, Cy, Cz, c, s, u0, u1, v0, v1):
         """All (column, primitive) hits: arrays col, z, top, bot, mat, u_m (texture u), ref_y, cos_inc, occluder."""
         w = self.world
-        fx, cx, fy, cy = self.fx, self.cx, self.fy, self.cy
+        fx, cx = self.fx, self.cx
         near = self.near
         Rc = self.max_range
         out = []
@@ -178,9 +185,7 @@ class Renderer:
                 cnt = np.maximum(hi - lo + 1, 0)
                 tot = int(cnt.sum())
                 if tot:
-                    rep = np.repeat(np.arange(len(idx)), cnt)
-                    start = np.cumsum(cnt) - cnt
-                    col = lo[rep] + (np.arange(tot) - start[rep])
+                    rep, col = _expand_spans(lo, cnt, tot)
                     xn = (col - cx) / fx
                     g = idx[rep]
                     nx = nrm[g, 0] * c - nrm[g, 1] * s
@@ -221,9 +226,7 @@ class Renderer:
                 cnt = np.where(vis, np.maximum(hi - lo + 1, 0), 0)
                 tot = int(cnt.sum())
                 if tot:
-                    rep = np.repeat(np.arange(len(idx)), cnt)
-                    start = np.cumsum(cnt) - cnt
-                    col = lo[rep] + (np.arange(tot) - start[rep])
+                    rep, col = _expand_spans(lo, cnt, tot)
                     xn = (col - cx) / fx
                     g = idx[rep]
                     xc_, zc_, r_ = xc[rep], zc[rep], r[rep]
