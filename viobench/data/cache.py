@@ -65,13 +65,10 @@ write_atomic = atomic.write_bytes
 
 
 def _renderer_version() -> str:
-    """A fingerprint of the world and renderer code: any change to it invalidates rendered caches."""
-    from viobench.data import render, textures, world
+    """The version of the rendered pixels: caches of another version are re-rendered."""
+    from viobench.data.render import RENDER_VERSION
 
-    h = hashlib.sha256()
-    for mod in (world, textures, render):
-        h.update(Path(mod.__file__).read_bytes())
-    return h.hexdigest()[:16]
+    return RENDER_VERSION
 
 
 def _pose_and_calib(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,6 +33,12 @@ import numpy as np
 
 from viobench.data.world import CANOPY, ROAD_TEX_DMAX, ROAD_TEX_PERIOD, World, bilinear
 
+# The version of the pixels this renderer (with world and textures) makes; cached sequences carry it.
+# Change it whenever any rendered frame changes: tests/test_render_golden.py pins frames' checksums,
+# so a changed frame under an unchanged version fails there. (The first value is the source hash the
+# first release used as its fingerprint, so caches rendered by it stay valid.)
+RENDER_VERSION = "3199fbd125a62f5b"
+
 _PAD = 4  # texels of wrap/replicate padding around each atlas tile
 _ATLAS_W = 8192
 
