@@ -72,8 +72,13 @@ from viobench.data.cache import sha256_file as _sha256
 # ===================================================================== recipes
 @dataclass(frozen=True)
 class Recipe:
-    """How a model is trained. `pairs_per_epoch` None = every training pair every epoch; else a fixed,
-    evenly spaced subsample (the same frames every epoch, spread over the sequences by their length)."""
+    """How a model is trained.
+
+    `pairs_per_epoch`: frame pairs per epoch (a model that reads windows of L pairs gets pairs/L windows,
+    so every model sees the same number of pairs); None = every window every epoch. The subsample is
+    evenly spaced over each sequence (shares by length); `resample` shifts it by a seeded random phase
+    each epoch, so successive epochs see different frames. `keep`: "best" ships the epoch with the lowest
+    mean validation RPE-trans, "last" the final epoch."""
 
     name: str = "cpu"
     epochs: int = 8
@@ -82,14 +87,21 @@ class Recipe:
     weight_decay: float = 1e-4
     grad_clip: float = 5.0
     pairs_per_epoch: int | None = 4000
+    resample: bool = True
+    keep: str = "best"
     val_fraction: float = 0.1
     val_frames: int | None = 100  # per sequence (the first frames of its validation tail); None = all
-    train_corruption: str = "none"  # comma-separated corruption strings, one drawn per sample
+    # comma-separated corruption strings, one drawn per sample (repeats weight a condition)
+    train_corruption: str = "none,none,occlusion,blur,imu_noise,imu_dropout"
     image_height: int | None = None  # None: the model config's (96 x 320 by default)
     image_width: int | None = None
     seed: int = 0
     checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
+
+    def __post_init__(self):
+        if self.keep not in ("best", "last"):
+            raise ValueError(f"recipe keep must be 'best' or 'last', got {self.keep!r}")
 
     def replace(self, **kw) -> Recipe:
         kw = {k: v for k, v in kw.items() if v is not None}
@@ -185,19 +197,24 @@ def split_frames(n: int, val_fraction: float, seq_len: int, val_frames: int | No
     return train_ends, (v0, v1)
 
 
-def training_index(data: TrainingData, recipe: Recipe, seq_len: int) -> list[tuple[str, int]]:
-    """The fixed list of (sequence, window end) trained on each epoch."""
+def training_index(data: TrainingData, recipe: Recipe, seq_len: int, epoch: int = 0) -> list[tuple[str, int]]:
+    """The list of (sequence, window end) trained on in `epoch` (the same every epoch unless `resample`)."""
     pools = {n: split_frames(data.length(n), recipe.val_fraction, seq_len, recipe.val_frames)[0] for n in data.seqs}
     total = sum(len(p) for p in pools.values())
     if total == 0:
         raise ValueError("no training pairs: the sequences are too short for the validation split")
+    windows = None if recipe.pairs_per_epoch is None else max(1, math.ceil(recipe.pairs_per_epoch / seq_len))
     out: list[tuple[str, int]] = []
     for n, pool in pools.items():
-        if recipe.pairs_per_epoch is None or recipe.pairs_per_epoch >= total:
+        if windows is None or windows >= total:
             pick = pool
         else:
-            m = max(1, int(round(recipe.pairs_per_epoch * len(pool) / total)))
-            pick = pool[np.linspace(0, len(pool) - 1, m).round().astype(int)]
+            m = max(1, int(round(windows * len(pool) / total)))
+            step = len(pool) / m
+            phase = 0.0
+            if recipe.resample:
+                phase = np.random.default_rng([recipe.seed, epoch, int(n) if n.isdigit() else len(n)]).random() * step
+            pick = pool[np.minimum(len(pool) - 1, (phase + step * np.arange(m)).astype(int))]
         out += [(n, int(k)) for k in np.unique(pick)]
     return out
 
@@ -408,7 +425,10 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     t_start = time.time()
     stopped = False
     adapter = _Adapter(model, net)
+    best = out / "best.pt"
     while epoch < recipe.epochs and not stopped:
+        index = training_index(data, recipe, L, epoch)
+        steps_per_epoch = math.ceil(len(index) / recipe.batch_size)
         rng = np.random.default_rng([recipe.seed, epoch])  # the epoch's order and corruption draws
         order = rng.permutation(len(index))
         draws = rng.integers(0, len(corrs), size=len(index))
@@ -445,11 +465,15 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         ep = {"epoch": epoch + 1, "step": step, "seconds": round(time.time() - t_start, 1),
               "train": {k: float(np.mean([r[k] for r in running])) for k in running[0]} if running else {},
               "val": val}
+        prev = [h["val"]["mean"]["rpe_trans_m"] for h in history]
+        ep["best"] = not prev or val["mean"]["rpe_trans_m"] < min(prev)
+        if ep["best"]:
+            _atomic_torch_save(net.state_dict(), best)
         history.append(ep)
         m = val["mean"]
         _log(f"epoch {epoch + 1}: train loss {ep['train'].get('total', float('nan')):.4f}, val ATE "
              f"{m['ate_trans_m']:.3f} m / {m['ate_rot_deg']:.3f} deg, RPE {m['rpe_trans_m']:.4f} m / "
-             f"{m['rpe_rot_deg']:.4f} deg ({ep['seconds']} s)", log_path)
+             f"{m['rpe_rot_deg']:.4f} deg ({ep['seconds']} s)" + (" (best so far)" if ep["best"] else ""), log_path)
         epoch += 1
         batch_in_epoch = 0
         save_ckpt()
@@ -459,8 +483,12 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     _atomic_json(history, out / "metrics.json")
     if done:
         final = out / f"{model}.pt"
-        save_weights(net, final, model, recipe.to_dict(), history[-1]["val"] if history else None,
-                     extra={"history": history, "steps": step})
+        chosen = history[-1] if history else None
+        if recipe.keep == "best" and history and best.is_file():
+            chosen = [h for h in history if h.get("best")][-1]
+            _load_state(net, _torch_load(best), best)
+        save_weights(net, final, model, recipe.to_dict(), chosen["val"] if chosen else None,
+                     extra={"history": history, "steps": step, "epoch": chosen["epoch"] if chosen else None})
         summary["weights"] = str(final)
         if install:
             summary["installed"] = str(install_weights(final, model))

@@ -50,6 +50,32 @@ def test_split_keeps_validation_apart():
     assert w["imu"].shape == (1, 11, 6) and np.linalg.norm(w["target"][0, :3]) > 0.1  # the car moves
 
 
+def test_resampling_moves_the_subsample_each_epoch():
+    data = T.TrainingData(["06"], (96, 32), 1, dataset="kitti", root=str(MINI))
+    _, (v0, _) = T.split_frames(51, 0.1, 1, None)
+    r = tiny_recipe(pairs_per_epoch=10)
+    e0, e1 = T.training_index(data, r, 1, 0), T.training_index(data, r, 1, 1)
+    assert e0 != e1 and len(e0) == len(e1) == 10 and all(1 <= k < v0 for _, k in e0 + e1)
+    assert e1 == T.training_index(data, r, 1, 1)  # seeded
+    fixed = r.replace(resample=False)
+    assert T.training_index(data, fixed, 1, 0) == T.training_index(data, fixed, 1, 3)
+    # pairs, not windows: a model reading windows of 3 pairs gets a third as many windows
+    assert len(T.training_index(data, r, 3, 0)) == 4
+    with pytest.raises(ValueError, match="keep"):
+        tiny_recipe(keep="first")
+
+
+def test_keep_best_ships_the_best_validation_epoch(tmp_path):
+    s = tiny_train("proposed-vision-only", tmp_path / "run", recipe=tiny_recipe(epochs=3))
+    rpe = [h["val"]["mean"]["rpe_trans_m"] for h in s["history"]]
+    best = int(np.argmin(rpe)) + 1
+    assert [h["best"] for h in s["history"]] == [r == min(rpe[:i + 1]) for i, r in enumerate(rpe)]
+    net, meta = T.load_weights(s["weights"], "proposed-vision-only")
+    assert meta["epoch"] == best and meta["metrics"]["mean"]["rpe_trans_m"] == min(rpe)
+    saved = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert all(torch.equal(v, saved[k]) for k, v in net.state_dict().items())
+
+
 def test_test_split_is_refused(tmp_path):
     with pytest.raises(ValueError, match="test"):
         T.train("proposed", tiny_recipe(sequences=("06", "07")), tmp_path, dataset="kitti", root=str(MINI),
