@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from viobench.baselines.proposed_config import ProposedConfig
+from viobench.baselines.proposed_config import IMU_MEAN, IMU_STD, ProposedConfig
 from viobench.baselines.proposed_model import MultiscaleCNN
 
 __all__ = ["PEER_MODELS", "DeepVONet", "PeerConfig", "PeerVio", "SelectFusionNet", "build_peer", "peer_loss"]
@@ -59,13 +59,14 @@ class PeerConfig:
     seq_len: int = 3  # frame pairs per window (training and inference)
     feature_dim: int = 256  # visual (and inertial) feature width
     imu_hidden: int = 64  # SelectFusion's bi-LSTM: 2 layers, 2 x 64 -> feature_dim
-    imu_acc_scale: float = 0.1
-    imu_gyro_scale: float = 2.0
+    imu_mean: tuple[float, ...] = IMU_MEAN  # standardisation as in ProposedConfig (training-split statistics)
+    imu_std: tuple[float, ...] = IMU_STD
     lstm_hidden: int = 256
     lstm_layers: int = 2
     dropout: float = 0.2
     rot_weight: float = 100.0  # DeepVO's kappa
     euler_seq: str = "xyz"
+    rotation_scale: float = 0.01  # rad per unit of the rotation output, as in ProposedConfig
     tau_start: float = 1.0  # hard mask: Gumbel-softmax temperature, annealed as in ProposedConfig
     tau_min: float = 0.5
     tau_anneal_rate: float = 1e-4
@@ -78,6 +79,10 @@ class PeerConfig:
             raise ValueError(f"mask {self.mask!r} does not fit kind {self.kind!r} (deepvo: none; selectfusion: soft|hard)")
         if self.seq_len < 1:
             raise ValueError("seq_len must be >= 1")
+        for f in ("imu_mean", "imu_std"):
+            object.__setattr__(self, f, tuple(float(v) for v in getattr(self, f)))
+        if len(self.imu_mean) != 6 or len(self.imu_std) != 6 or min(self.imu_std) <= 0:
+            raise ValueError("imu_mean and imu_std need 6 values each, std > 0")
 
     @property
     def uses_imu(self) -> bool:
@@ -140,7 +145,7 @@ class _PeerBase(nn.Module):
     def head(self, feats: torch.Tensor) -> dict[str, torch.Tensor]:
         h, _ = self.lstm(feats)
         y = self.out(self.drop(h))
-        return {"translation": y[..., :3], "rotation": y[..., 3:]}
+        return {"translation": y[..., :3], "rotation": y[..., 3:] * self.config.rotation_scale}
 
     def forward(self, images, imu=None, imu_mask=None) -> dict[str, torch.Tensor]:
         return self.head(self.features(images, imu, imu_mask))
@@ -159,15 +164,15 @@ class ImuBiLSTM(nn.Module):
 
     def __init__(self, cfg: PeerConfig):
         super().__init__()
-        self.register_buffer("scale", torch.tensor([cfg.imu_acc_scale] * 3 + [cfg.imu_gyro_scale] * 3),
-                             persistent=False)
+        self.register_buffer("mean", torch.tensor(cfg.imu_mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("scale", 1.0 / torch.tensor(cfg.imu_std, dtype=torch.float32), persistent=False)
         self.lstm = nn.LSTM(7, cfg.imu_hidden, 2, batch_first=True, bidirectional=True)
         self.project = nn.Sequential(nn.Linear(2 * cfg.imu_hidden, cfg.feature_dim), nn.ReLU(inplace=True),
                                      nn.Dropout(cfg.dropout))
 
     def forward(self, imu: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         m = mask.to(imu.dtype)[..., None]
-        h, _ = self.lstm(torch.cat([imu * self.scale * m, m], dim=-1))
+        h, _ = self.lstm(torch.cat([(imu - self.mean) * self.scale * m, m], dim=-1))
         H = h.shape[-1] // 2
         return self.project(torch.cat([h[:, -1, :H], h[:, 0, H:]], dim=-1))  # forward end, backward end
 

@@ -17,6 +17,10 @@ from typing import Any
 
 FUSIONS = ("adaptive", "concat", "vision_only")
 LOSSES = ("uncertainty", "mse")
+# Mean and standard deviation of the 100 Hz IMU over the training split (00, 01, 02, 05, 06, 08, 09; 198,207
+# samples; accel x y z [m/s^2], gyro x y z [rad/s], IMU frame), the inputs' standardisation.
+IMU_MEAN = (-0.0690, 0.0809, 9.7919, 0.0001, 0.0005, -0.0057)
+IMU_STD = (1.0072, 1.1724, 0.3959, 0.0236, 0.0269, 0.1692)
 BLOCKS = ("conv", "multiscale", "residual")
 EULER_SEQS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
@@ -48,8 +52,9 @@ class ProposedConfig:
     imu_window: int = 11  # 100 Hz samples between 10 Hz frames, both ends (viobench.env.IMU_WINDOW)
     imu_channels: int = 6  # accel xyz [m/s^2], gyro xyz [rad/s], IMU frame
     imu_patch: int = 1  # samples per token; the window is zero padded up to a multiple
-    imu_acc_scale: float = 0.1  # input scaling: accel * 0.1, gyro * 2 -> both roughly O(1)
-    imu_gyro_scale: float = 2.0
+    # per-channel standardisation (x - mean) / std, the statistics of the training split's IMU
+    imu_mean: tuple[float, ...] = IMU_MEAN
+    imu_std: tuple[float, ...] = IMU_STD
     vit_dim: int = 128
     vit_depth: int = 4
     vit_heads: int = 4
@@ -76,6 +81,7 @@ class ProposedConfig:
     branch_head_hidden: int = 128  # the per-branch auxiliary pose + log-variance heads (adaptive only)
     logvar_bound: float = 10.0  # s = bound * tanh(raw / bound): soft bound, never a dead gradient
     euler_seq: str = "xyz"  # scipy convention (lowercase extrinsic); rotation output and targets
+    rotation_scale: float = 0.01  # rad per unit of the rotation heads' output (inter-frame rotations ~0.016 rad rms)
 
     # ---- loss ----------------------------------------------------------------------------------
     loss: str = "uncertainty"  # "uncertainty" (paper's L_total) or "mse" (paper's L_pose)
@@ -86,7 +92,7 @@ class ProposedConfig:
 
     def __post_init__(self):
         for f in ("cnn_channels", "cnn_kernels", "cnn_strides", "cnn_blocks", "multiscale_kernels",
-                  "visual_pool"):
+                  "visual_pool", "imu_mean", "imu_std"):
             v = getattr(self, f)
             if isinstance(v, list):
                 object.__setattr__(self, f, tuple(v))
@@ -97,6 +103,10 @@ class ProposedConfig:
             raise ValueError(f"unknown cnn block(s) {bad}; choose from {BLOCKS}")
         if self.cnn_blocks[0] != "conv":
             raise ValueError("the first stage must be a plain conv (it sees the 2-channel image pair)")
+        if len(self.imu_mean) != self.imu_channels or len(self.imu_std) != self.imu_channels or min(self.imu_std) <= 0:
+            raise ValueError(f"imu_mean and imu_std need {self.imu_channels} values each, std > 0")
+        if self.rotation_scale <= 0:
+            raise ValueError("rotation_scale must be positive")
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if self.loss not in LOSSES:

@@ -174,8 +174,8 @@ class ImuViT(nn.Module):
         super().__init__()
         self.cfg = cfg
         c, p, d = cfg.imu_channels, cfg.imu_patch, cfg.vit_dim
-        scale = [cfg.imu_acc_scale] * 3 + [cfg.imu_gyro_scale] * 3 if c == 6 else [1.0] * c
-        self.register_buffer("scale", torch.tensor(scale, dtype=torch.float32), persistent=False)
+        self.register_buffer("mean", torch.tensor(cfg.imu_mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("scale", 1.0 / torch.tensor(cfg.imu_std, dtype=torch.float32), persistent=False)
         self.embed = nn.Linear(p * (c + 1), d)
         self.cls = nn.Parameter(torch.zeros(1, 1, d))
         self.pos = nn.Parameter(torch.zeros(1, cfg.imu_tokens + 1, d))
@@ -191,7 +191,7 @@ class ImuViT(nn.Module):
         B, K, C = imu.shape
         p, T = self.cfg.imu_patch, self.cfg.imu_tokens
         mask = torch.ones(B, K, dtype=imu.dtype, device=imu.device) if imu_mask is None else imu_mask.to(imu.dtype)
-        x = imu * self.scale * mask[..., None]  # dropped / padded samples are exactly zero
+        x = (imu - self.mean) * self.scale * mask[..., None]  # standardised; dropped / padded samples exactly zero
         x = torch.cat([x, mask[..., None]], dim=-1)
         if T * p > K:
             x = F.pad(x, (0, 0, 0, T * p - K))
@@ -210,12 +210,13 @@ class PoseHead(nn.Module):
     """Feature -> translation (B, 3), rotation (B, 3) Euler angles, log-variances s_t, s_r (B, 1).
 
     Two MLPs (translation and rotation), each giving its 3 values and one log-variance. The
-    log-variances are softly bounded, s = b tanh(raw / b). The last layers start small, so a fresh
-    network predicts ~zero motion with s ~ 0."""
+    log-variances are softly bounded, s = b tanh(raw / b). The rotation MLP's output is in units of
+    `rotation_scale` rad. The last layers start small, so a fresh network predicts ~zero motion with s ~ 0."""
 
-    def __init__(self, in_dim: int, hidden: int, dropout: float, logvar_bound: float = 10.0):
+    def __init__(self, in_dim: int, hidden: int, dropout: float, logvar_bound: float = 10.0,
+                 rotation_scale: float = 1.0):
         super().__init__()
-        self.bound = float(logvar_bound)
+        self.bound, self.rotation_scale = float(logvar_bound), float(rotation_scale)
         self.trans = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
                                    nn.Linear(hidden, 4))
         self.rot = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
@@ -229,7 +230,8 @@ class PoseHead(nn.Module):
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         t, r = self.trans(f), self.rot(f)
-        return {"translation": t[:, :3], "rotation": r[:, :3], "s_t": self._s(t[:, 3:]), "s_r": self._s(r[:, 3:])}
+        return {"translation": t[:, :3], "rotation": r[:, :3] * self.rotation_scale, "s_t": self._s(t[:, 3:]),
+                "s_r": self._s(r[:, 3:])}
 
 
 def _branch_logvar(out: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -318,10 +320,10 @@ class ProposedNet(nn.Module):
         if cfg.fusion == "adaptive":
             self.fusion = AdaptiveFusion(cfg)
             self.branch_heads = nn.ModuleDict({
-                "imu": PoseHead(D, cfg.branch_head_hidden, cfg.dropout, cfg.logvar_bound),
-                "visual": PoseHead(D, cfg.branch_head_hidden, cfg.dropout, cfg.logvar_bound)})
+                "imu": PoseHead(D, cfg.branch_head_hidden, cfg.dropout, cfg.logvar_bound, cfg.rotation_scale),
+                "visual": PoseHead(D, cfg.branch_head_hidden, cfg.dropout, cfg.logvar_bound, cfg.rotation_scale)})
         in_dim = 2 * D if cfg.fusion == "concat" else D
-        self.head = PoseHead(in_dim, cfg.head_hidden, cfg.dropout, cfg.logvar_bound)
+        self.head = PoseHead(in_dim, cfg.head_hidden, cfg.dropout, cfg.logvar_bound, cfg.rotation_scale)
 
     # -- temperature ------------------------------------------------------------------------
     @property
