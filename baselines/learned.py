@@ -294,6 +294,6 @@ def export_fp16(src: Path, dst: Path) -> Path:
     keep = {k: v for k, v in meta.items() if k not in ("format", "model", "config", "recipe", "metrics", "dtype",
                                                         "sha256", "torch")}
     return save_weights(net, dst, meta["model"], meta.get("recipe"), meta.get("metrics"), fp16=True,
-                        extra={**keep, "exported_from": str(src)})
+                        extra={**keep, "exported_from": Path(src).name})
 
 

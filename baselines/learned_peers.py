@@ -229,10 +229,10 @@ class PeerVio:
     over them from a zero LSTM state and reports the last pair's pose (no covariance).
 
     Config: `weights` (path; default: the weights lookup of `viobench.baselines.training.find_weights`),
-    `device` ("cpu"), `threads` (torch threads; None leaves torch's setting)."""
+    `device` ("cpu"), `threads` (torch threads, default 1 as for `proposed`; 0 leaves torch's setting)."""
 
     def __init__(self, model: str = "deepvo", weights: str | None = None, device: str = "cpu",
-                 threads: int | None = None):
+                 threads: int | None = 1):
         from viobench.baselines.learned import find_weights
 
         if model not in PEER_MODELS:

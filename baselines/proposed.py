@@ -48,12 +48,13 @@ class ProposedVio:
     """The proposed network + UKF. Config: `model` (registered name), `weights` (path; default the weights
     lookup), `mc_samples` (None: the trained config's), `q_scale`, `r_scale` (1.0), `cv_q_trans` (0.5 m),
     `cv_q_rot` (0.02 rad), UKF `alpha` (1e-3), `beta` (2), `gamma` (1), `device` ("cpu"), `threads`
-    (torch threads, None leaves torch's setting)."""
+    (torch threads, default 1 so that parallel cells do not oversubscribe the cores; 0 leaves torch's
+    setting)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  q_scale: float = 1.0, r_scale: float = 1.0, cv_q_trans: float = 0.5, cv_q_rot: float = 0.02,
                  alpha: float = 1e-3, beta: float = 2.0, gamma: float = 1.0, device: str = "cpu",
-                 threads: int | None = None):
+                 threads: int | None = 1):
         if model not in PROPOSED_MODELS:
             raise ValueError(f"unknown proposed variant {model!r}; one of {sorted(PROPOSED_MODELS)}")
         if mc_samples is not None and int(mc_samples) < 1:
