@@ -3,7 +3,11 @@
 - `deepvo`: Wang et al., "DeepVO: Towards End-to-End Visual Odometry with Deep Recurrent Convolutional
   Neural Networks" (ICRA 2017), scaled down for CPUs: a CNN on two stacked consecutive frames, a
   two-layer LSTM over the frame pairs, a linear regressor to the relative pose (translation + Euler
-  angles), loss ||p - p^||^2 + kappa ||e - e^||^2 (kappa = 100, DeepVO's weighting). Vision only.
+  angles), loss ||p - p^||^2 + kappa ||e - e^||^2, DeepVO's form. Vision only. kappa = 1000 here, not
+  DeepVO's 100: with 100 neither peer learned rotation at all on our data (train ||e - e^||^2 stayed at
+  3.36e-4 rad^2, the targets' own mean square, for all 8 epochs of the CPU recipe, validation RPE-rot
+  0.87 deg = zero rotation), because the rotation term was ~1 % of the loss; 1000 makes the two terms
+  about equal at the start (mean ||p||^2 ~ 0.4 m^2 and ||e||^2 ~ 3.4e-4 rad^2 per pair).
 - `selectfusion-soft` / `selectfusion-hard`: Chen et al., "Selective Sensor Fusion for Neural
   Visual-Inertial Odometry" (CVPR 2019): visual features (the same CNN) and inertial features (a two-layer
   bidirectional LSTM over the IMU window) are concatenated and masked, soft: a sigmoid mask
@@ -64,7 +68,7 @@ class PeerConfig:
     lstm_hidden: int = 256
     lstm_layers: int = 2
     dropout: float = 0.2
-    rot_weight: float = 100.0  # DeepVO's kappa
+    rot_weight: float = 1000.0  # DeepVO's kappa (its paper: 100; see the module docstring)
     euler_seq: str = "xyz"
     rotation_scale: float = 0.01  # rad per unit of the rotation output, as in ProposedConfig
     tau_start: float = 1.0  # hard mask: Gumbel-softmax temperature, annealed as in ProposedConfig
