@@ -35,8 +35,10 @@ def test_wheel_contents(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     for must in ("viobench/corruptions/__init__.py", "viobench/baselines/__init__.py",
                  "viobench/leaderboard/__init__.py", "viobench/data/assets/kitti_odometry.tar.xz",
-                 "viobench/data/assets/LICENSE-DATA", "viobench/data/assets/LICENSE-CC-BY-NC-SA-3.0.txt"):
+                 "viobench/data/assets/LICENSE-DATA", "viobench/data/assets/LICENSE-CC-BY-NC-SA-3.0.txt",
+                 "viobench/baselines/weights/proposed.pt", "viobench/baselines/weights/proposed.json",
+                 "viobench/baselines/weights/LICENSE-WEIGHTS"):
         assert must in names, must
     tops = {n.split("/", 1)[0] for n in names if not n.split("/", 1)[0].endswith(".dist-info")}
     assert tops == {"viobench"}, tops
-    assert wheel.stat().st_size < 8_000_000
+    assert wheel.stat().st_size < 24_000_000  # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + code
