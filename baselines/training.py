@@ -67,6 +67,7 @@ from viobench.baselines.learned import (  # noqa: F401  (re-exported: the traini
 )
 
 from viobench.data.cache import sha256_file as _sha256
+from viobench.corruptions.registry import sequence_id
 
 
 # ===================================================================== recipes
@@ -213,7 +214,7 @@ def training_index(data: TrainingData, recipe: Recipe, seq_len: int, epoch: int 
             step = len(pool) / m
             phase = 0.0
             if recipe.resample:
-                phase = np.random.default_rng([recipe.seed, epoch, int(n) if n.isdigit() else len(n)]).random() * step
+                phase = np.random.default_rng([recipe.seed, epoch, sequence_id(n)]).random() * step
             pick = pool[np.minimum(len(pool) - 1, (phase + step * np.arange(m)).astype(int))]
         out += [(n, int(k)) for k in np.unique(pick)]
     return out

@@ -7,15 +7,10 @@ import platform
 
 
 def one_core() -> None:
-    """Pin numerical libraries to one thread (call before importing numpy-heavy code)."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    try:
-        import cv2
+    """Pin numerical libraries to one thread and the process to one core (call before numpy-heavy imports)."""
+    from viobench.grid import one_thread_per_process
 
-        cv2.setNumThreads(1)
-    except ImportError:
-        pass
+    one_thread_per_process()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
@@ -33,3 +28,29 @@ def machine() -> str:
         pass
     return (f"{cpu}; {os.cpu_count()} cores; python {platform.python_version()}; "
             f"numpy {numpy.__version__}; opencv {cv2.__version__}")
+
+
+CONSTANT_STEP = (0.0, 0.0, 1.0, 0.0, 0.01, 0.0)  # 1 m forward, 0.01 rad about y, every frame
+
+
+class ConstantModel:
+    """The cheapest model: the same relative pose every frame (runner and executor overhead benchmarks)."""
+
+    def __init__(self):
+        import numpy as np
+
+        self.pose = np.array(CONSTANT_STEP)
+
+    def reset(self, info, seed):
+        pass
+
+    def step(self, obs):
+        return self.pose
+
+
+def register_constant_model(name: str = "bench-constant") -> str:
+    """Register `ConstantModel` under `name` (replacing an earlier registration); returns the name."""
+    from viobench.registry import register_model
+
+    register_model(name, override=True)(ConstantModel)
+    return name

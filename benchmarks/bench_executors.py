@@ -24,27 +24,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import machine  # noqa: E402
+from _common import machine, register_constant_model  # noqa: E402
 
-import numpy as np  # noqa: E402
-
-from viobench.registry import register_model  # noqa: E402
 from viobench.runner import LocalExecutor, make_cells, run_grid  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = ROOT / "tests" / "data" / "kitti_mini"
-STEP = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
-
-
-@register_model("bench-constant", override=True)
-class Constant:
-    """A constant relative pose: the cheapest model."""
-
-    def reset(self, info, seed):
-        pass
-
-    def step(self, obs):
-        return STEP
+MODEL = register_constant_model()
 
 
 def timed(cells, make_executor, repeats: int) -> float:
@@ -69,11 +55,11 @@ def main() -> None:
     ap.add_argument("--no-ray", action="store_true")
     args = ap.parse_args()
 
-    cells = make_cells(["bench-constant"], ["every"], sequences=["06"], seeds=[int(s) for s in args.seeds.split(",")],
+    cells = make_cells([MODEL], ["every"], sequences=["06"], seeds=[int(s) for s in args.seeds.split(",")],
                        dataset="kitti", root=MINI, frames=args.frames, progress=False)
     n = len(cells)
     print(f"# {machine()}")
-    print(f"# grid: {n} cells (bench-constant x every x seeds {args.seeds}), kitti_mini 06 frames {args.frames}")
+    print(f"# grid: {n} cells ({MODEL} x every x seeds {args.seeds}), kitti_mini 06 frames {args.frames}")
     rows = [("local-1", timed(cells, lambda: LocalExecutor(1), args.repeats)),
             (f"local-{args.cpus}", timed(cells, lambda: LocalExecutor(args.cpus), args.repeats))]
     if not args.no_ray:

@@ -23,28 +23,17 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import machine, one_core  # noqa: E402
+from _common import CONSTANT_STEP, ConstantModel, machine, one_core, register_constant_model  # noqa: E402
 
 one_core()
 
 import numpy as np  # noqa: E402
 
 from viobench.env import make_kitti_env  # noqa: E402
-from viobench.registry import register_model  # noqa: E402
 from viobench import runner  # noqa: E402
 
-STEP = np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
-
-
-@register_model("bench-nothing", override=True)
-class Nothing:
-    """Does nothing: a constant relative pose."""
-
-    def reset(self, info, seed):
-        pass
-
-    def step(self, obs):
-        return STEP
+STEP = np.array(CONSTANT_STEP)
+MODEL = register_constant_model()
 
 
 def best(fn, repeats: int) -> float:
@@ -71,9 +60,9 @@ def main() -> None:
 
         seq = make_sequence(max(args.frames, 2), size=(1226, 370), name=args.sequence)
         runner._OPENED[("embedded", None, None, seq.name)] = seq  # the runner reads this in-memory sequence
-        cell = runner.Cell(model="bench-nothing", sequence=seq.name, frames=(0, args.frames), checksum="synthetic")
+        cell = runner.Cell(model=MODEL, sequence=seq.name, frames=(0, args.frames), checksum="synthetic")
     else:
-        cell = runner.make_cells(["bench-nothing"], sequences=[args.sequence],
+        cell = runner.make_cells([MODEL], sequences=[args.sequence],
                                  dataset="kitti" if args.root else "embedded", root=args.root,
                                  frames=(0, args.frames), progress=True)[0]
         seq = runner._open_sequence(cell)
@@ -94,7 +83,7 @@ def main() -> None:
     for _ in range(n):
         obs_list.append(obs)
         obs, _, done, _, _ = env.step(STEP)
-    model = Nothing()
+    model = ConstantModel()
 
     def model_loop():
         for o in obs_list:

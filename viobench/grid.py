@@ -58,6 +58,11 @@ def task_failed_records(task, reason: str, error_type: str | None = None) -> lis
 
 def _worker_init() -> None:
     """One thread per worker process for OpenCV and BLAS: the pool already uses the cores."""
+    one_thread_per_process()
+
+
+def one_thread_per_process() -> None:
+    """Pin OpenMP/BLAS (environment) and OpenCV to one thread in this process."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     try:
