@@ -8,7 +8,7 @@ Classical:
 Learned (need trained weights: `viobench train --model M`; torch loads only when one is built):
 - `proposed` and its ablation variants `proposed-standard-fusion`, `proposed-adaptive-fusion`,
   `proposed-uncertainty-loss`, `proposed-vision-only` (`viobench.baselines.proposed`);
-- the peers `deepvo`, `selectfusion-soft`, `selectfusion-hard` (`viobench.baselines.learned_peers`).
+- the peers `deepvo`, `selectfusion-soft`, `selectfusion-hard` (`viobench.baselines.learned_peers`, `peer_runtime`).
 """
 
 from viobench.baselines import (  # noqa: F401  (register the models)
@@ -19,7 +19,7 @@ from viobench.baselines import (  # noqa: F401  (register the models)
 )
 from viobench.baselines.episode import run_episode
 
-from viobench.registry import register_model
+from viobench.model_api import register_model
 
 __all__ = ["run_episode"]
 
@@ -30,17 +30,21 @@ _PEERS = {
 }
 
 
-def _peer_factory(name: str):
-    def make(**cfg):
-        from viobench.baselines.learned_peers import (
-            PeerVio,  # torch loads here, not on import
-        )
+class PeerFactory:
+    """Builds the runtime model of one learned peer (torch loads here, not on import); picklable by reference,
+    so a worker process can receive it."""
 
-        return PeerVio(model=name, **cfg)
+    def __init__(self, name: str):
+        self.name = name
 
-    make.__name__ = f"make_{name.replace('-', '_')}"
-    return make
+    def __call__(self, **cfg):
+        from viobench.baselines.peer_runtime import PeerVio
+
+        return PeerVio(model=self.name, **cfg)
+
+    def __reduce__(self):
+        return (PeerFactory, (self.name,))
 
 
 for _name, (_req, _desc) in _PEERS.items():
-    register_model(_name, requires=_req, description=_desc)(_peer_factory(_name))
+    register_model(_name, requires=_req, description=_desc)(PeerFactory(_name))

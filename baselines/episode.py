@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from viobench.registry import as_estimate, sequence_info
+from viobench.model_api import as_estimate, sequence_info
 
 
 def run_episode(model, env, start: int | None = None, stop: int | None = None, seed: int = 0):

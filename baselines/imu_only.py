@@ -30,7 +30,7 @@ from viobench.baselines.inertial import (
 )
 from viobench.baselines.stereo_vo import StereoTracker
 
-from viobench.registry import Estimate, SequenceInfo, register_model
+from viobench.model_api import Estimate, SequenceInfo, register_model
 
 
 @register_model("imu-only", requires=("imu", "stereo"),

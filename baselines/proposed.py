@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 from viobench.baselines.learned import LEARNED_MODELS, find_weights, prepare_image
 
-from viobench.registry import Estimate, SequenceInfo, register_model
+from viobench.model_api import Estimate, SequenceInfo, register_model
 
 PROPOSED_MODELS = {k: v[1] for k, v in LEARNED_MODELS.items() if v[0] == "proposed"}
 _VAR_FLOOR = (1e-6, 1e-8)  # m^2, rad^2

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from viobench.geometry import invert, make_pose, pose_to_vec, vec_to_pose
-from viobench.registry import Estimate, SequenceInfo, register_model
+from viobench.model_api import Estimate, SequenceInfo, register_model
 
 __all__ = ["StereoTracker", "StereoVO", "TrackResult", "preprocess"]
 

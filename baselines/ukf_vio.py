@@ -38,7 +38,7 @@ from viobench.baselines.inertial import (
 from viobench.baselines.stereo_vo import StereoTracker
 
 from viobench.geometry import make_pose, pose_to_vec, vec_to_pose
-from viobench.registry import Estimate, SequenceInfo, register_model
+from viobench.model_api import Estimate, SequenceInfo, register_model
 from viobench.ukf import SigmaPoints, UKFNumericalError, UnscentedKalmanFilter
 from viobench.ukf_ops import RotationStateOps
 

@@ -1,14 +1,14 @@
-"""Frames per second of a batch-capable model's inference at batch sizes 1, 8, 32 (`viobench.batching`).
+"""Frames per second of a batch-capable model's inference at batch sizes 1, 8, 32 (`viobench.tasks`).
 
 Usage: python benchmarks/bench_batched_inference.py [--model NAME] [--batches 1,8,32] [--frames 0:20]
                                                     [--device cpu|cuda] [--root R --sequence S]
 
 Runs any registered model that supports batching (`reset_batch`/`step_batch`, see `viobench.registry`):
 B cells (seeds 0..B-1 of `--corruption`, default none, on one sequence slice) through
-`viobench.batching.run_batch`, i.e. the runner's own batched path (a `SyncVectorEnv` of B envs, one
-`step_batch` call a frame). Reports model frames/s (frames / time inside `step_batch`) and end-to-end
-frames/s (frames / wall time of the batch, env and scoring included). At batch 1 the model goes through
-the same batched path with B = 1.
+`viobench.runner.run_cells`, i.e. the runner's own batched path (B envs stepped in lockstep, one
+`step_batch` call a frame in the model's worker process). Reports model frames/s (frames / time inside
+`step_batch`) and end-to-end frames/s (frames / wall time of the batch: the worker's start, env and scoring
+included). At batch 1 the model's plain `step` is called, as for any single cell.
 
 Without `--model` it runs `bench-batch-cnn`, registered here: a small torch CNN (two strided convolutions
 and a linear head on the 4x-downsampled image) whose batched call is one forward pass, on `--device`
@@ -28,9 +28,9 @@ from _common import machine  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from viobench.batching import run_batch, supports_batching  # noqa: E402
 from viobench.registry import get_model_entry, register_model  # noqa: E402
-from viobench.runner import make_cells  # noqa: E402
+from viobench.runner import make_cells, run_cells  # noqa: E402
+from viobench.tasks import supports_batching  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = ROOT / "tests" / "data" / "kitti_mini"
@@ -102,9 +102,9 @@ def main() -> None:
         cells = make_cells([args.model], [args.corruption], sequences=[args.sequence], seeds=list(range(b)),
                            dataset="kitti", root=args.root or MINI, frames=args.frames, model_config=cfg,
                            progress=False)
-        run_batch(cells[:1])  # warm-up (imports, first reads)
+        run_cells(cells[:1])  # warm-up (imports, first reads)
         t0 = time.perf_counter()
-        recs = run_batch(cells)
+        recs = run_cells(cells)
         wall = time.perf_counter() - t0
         bad = [r.reason for r in recs if not r.ok]
         if bad:

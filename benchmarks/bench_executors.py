@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import machine, register_constant_model  # noqa: E402
 
-from viobench.runner import LocalExecutor, make_cells, run_grid  # noqa: E402
+from viobench.grid import LocalExecutor, make_cells, run_grid  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = ROOT / "tests" / "data" / "kitti_mini"

@@ -4,6 +4,8 @@ A corruption is a class (a subclass of `viobench.corruptions.base.Corruption`) r
 `@register_corruption(name, levels=..., paper_level=...)`, or published by another package under the entry
 point group `viobench.corruptions` (the entry point may name the class, or a module whose import registers
 it). `make_config(name, severity, **overrides)` turns a name into a frozen, hashable `CorruptionConfig`.
+Plugins follow the policy of `viobench.plugins`: a broken or clashing one is skipped with a `PluginWarning`
+naming it, and asking for its name raises a `PluginError` naming the plugin and the original exception.
 
 Seeding rule: every random draw comes from `np.random.default_rng([seed, seq_id, frame, corruption_id])`
 (`frame_rng`), with `seq_id = int(name)` for numeric sequence names and `zlib.crc32(name)` otherwise, and
@@ -13,11 +15,14 @@ Seeding rule: every random draw comes from `np.random.default_rng([seed, seq_id,
 from __future__ import annotations
 
 import importlib.metadata
+import inspect
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from viobench.plugins import PluginFailure, clash_error, entry_points, failures_note, load_plugin
 
 ENTRY_POINT_GROUP = "viobench.corruptions"
 EPISODE = 2**32 - 1  # the `frame` slot of draws made once per episode (e.g. the IMU bias)
@@ -111,6 +116,8 @@ class CorruptionSpec:
 
 
 _REGISTRY: dict[str, CorruptionSpec] = {}
+_FAILURES: dict[str, PluginFailure] = {}  # entry point name -> why that corruption plugin was skipped
+_CHECKED: set[tuple[str, str]] = set()  # (name, value) of the entry points `list_corruptions` has loaded
 
 
 def register_corruption(name: str, *, levels: dict[int, dict[str, Any]] | None = None,
@@ -127,7 +134,9 @@ def register_corruption(name: str, *, levels: dict[int, dict[str, Any]] | None =
 
     def deco(cls: type) -> type:
         if name in _REGISTRY and not replace and _REGISTRY[name].cls is not cls:
-            raise ValueError(f"corruption {name!r} is already registered (by {_REGISTRY[name].cls.__qualname__})")
+            old = _REGISTRY[name].cls
+            raise clash_error("corruption", name, f"{old.__module__}.{old.__qualname__}",
+                              "pass replace=True to replace it")
         lv = levels
         if lv is None:
             base = dict(defaults if defaults is not None else getattr(cls, "defaults", {}))
@@ -145,42 +154,58 @@ def register_corruption(name: str, *, levels: dict[int, dict[str, Any]] | None =
 
 
 def unregister_corruption(name: str) -> None:
+    """Remove a corruption (tests and interactive use); its entry point, if any, loads again when asked for."""
     _REGISTRY.pop(name, None)
+    _FAILURES.pop(name, None)
+    _CHECKED.difference_update({c for c in _CHECKED if c[0] == name})
 
 
-def _entry_points() -> list:
-    try:
-        return list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
-    except TypeError:  # very old importlib.metadata
-        return list(importlib.metadata.entry_points().get(ENTRY_POINT_GROUP, []))
-
-
-def _load_entry_point(ep) -> None:
+def _load_entry_point(ep: importlib.metadata.EntryPoint) -> None:
+    """Register what entry point `ep` names: a `Corruption` class, or a module whose import registers it."""
     obj = ep.load()
-    if ep.name not in _REGISTRY and isinstance(obj, type):
-        register_corruption(ep.name)(obj)
+    spec = _REGISTRY.get(ep.name)
+    if isinstance(obj, type):
+        if spec is None or spec.cls is not obj:
+            register_corruption(ep.name)(obj)  # a clash if another class holds the name
+    elif not inspect.ismodule(obj):
+        raise TypeError(f"entry point {ep.value} is a {type(obj).__name__}, not a Corruption class or a module")
+    elif spec is None:
+        raise ValueError(f"importing module {obj.__name__} registered no corruption {ep.name!r}")
+
+
+def _load(ep: importlib.metadata.EntryPoint) -> bool:
+    return load_plugin(ep, "corruption", _load_entry_point, _FAILURES, _REGISTRY)
 
 
 def get_corruption(name: str) -> CorruptionSpec:
-    """The registered corruption `name`, loading a `viobench.corruptions` entry point of that name if needed."""
-    if name not in _REGISTRY:
-        for ep in _entry_points():
-            if ep.name == name:
-                _load_entry_point(ep)
-                break
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown corruption {name!r}; known: {', '.join(list_corruptions())}")
-    return _REGISTRY[name]
+    """The registered corruption `name`, loading a `viobench.corruptions` entry point of that name if needed.
+
+    A KeyError for unknown names; a PluginError (a KeyError) naming the plugin when its plugin failed to load."""
+    if name not in _REGISTRY and name not in _FAILURES:
+        ep = next((ep for ep in entry_points(ENTRY_POINT_GROUP) if ep.name == name), None)
+        if ep is not None and _load(ep):
+            _CHECKED.add((ep.name, ep.value))
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if name in _FAILURES:
+        raise _FAILURES[name].lookup_error("corruption", name) from _FAILURES[name].error
+    raise KeyError(f"unknown corruption {name!r}; known: {', '.join(list_corruptions())}" + failures_note(_FAILURES))
+
+
+def reload_entry_points() -> None:
+    """Forget which corruption entry points were loaded or skipped (after installing or fixing a plugin)."""
+    _FAILURES.clear()
+    _CHECKED.clear()
 
 
 def list_corruptions() -> list[str]:
-    """Names of every registered corruption, entry points included (in registration order)."""
-    for ep in _entry_points():
-        if ep.name not in _REGISTRY:
-            try:
-                _load_entry_point(ep)
-            except Exception:  # a broken third-party plugin must not break listing
-                continue
+    """Names of every registered corruption, entry points included (in registration order).
+
+    Every entry point is loaded once: a broken or clashing one is skipped with a PluginWarning."""
+    for ep in entry_points(ENTRY_POINT_GROUP):
+        if (ep.name, ep.value) not in _CHECKED and ep.name not in _FAILURES:
+            _CHECKED.add((ep.name, ep.value))
+            _load(ep)
     return list(_REGISTRY)
 
 

@@ -1,7 +1,7 @@
 """viobench.leaderboard: the leaderboard (LEADERBOARD.md and a static index.html) and third-party submissions.
 
-    viobench leaderboard [--store DIR ...] [--out DIR]          (viobench/cli_leaderboard.py)
-    viobench submit --name N --trajectories DIR --meta meta.json [--store DIR]
+    viobench leaderboard [--results DIR ...] [--out DIR]          (viobench/cli_leaderboard.py)
+    viobench submit --name N --trajectories DIR --meta meta.json [--results DIR] [--replace [--force]]
 
 Modules (flat):
 
@@ -11,6 +11,7 @@ Modules (flat):
 - `html`      the self-contained, sortable index.html
 - `reference` the paper's reported figures (`reference/table*.csv`), shown apart and never ranked
 - `site`      `write_leaderboard(sources, out)`: every file
+- `meta`      a submission's meta.json: its schema (from `schema.json`'s `$defs/submission`) and limits
 - `submit`    validating, scoring and storing submissions (docs/SUBMITTING.md)
 - `demo`      synthetic records for tests (made-up numbers; never published)
 

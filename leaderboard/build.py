@@ -22,13 +22,22 @@ Every figure is first the mean over seeds (per sequence), then the mean over the
 needs every sequence of the group, otherwise it shows "-" (not run). A cell any of whose runs failed shows
 "failed" (the reasons are listed under the board), sorts after every number, and makes the derived columns
 (mean, degradation, mCE) "failed" too. Rows are ranked by the mean over corruptions (lower is better).
+
+Every text of the Markdown that comes from records (model names, conditions, a submission's authors and url,
+failure reasons, file names) goes through `md_escape`: HTML-escaped and with Markdown's link, image, emphasis,
+code and table characters escaped, on one line. A submission's url is shown only where it is an http(s) URL
+(`safe_url`).
 """
 
 from __future__ import annotations
 
+import html
 import math
+import re
+import unicodedata
 from dataclasses import dataclass, field
 from typing import Any, Iterable
+from urllib.parse import urlsplit
 
 import numpy as np
 import pandas as pd
@@ -172,6 +181,30 @@ def _fmt_params(n: float) -> str:
     return f"{n / 1e6:.3f} M" if n >= 1_000_000 else (f"{n / 1e3:.1f} k" if n >= 1000 else str(n))
 
 
+def safe_url(url: Any) -> str:
+    """`url` where it is an absolute http(s) URL without spaces or control characters, else ""."""
+    if not isinstance(url, str) or not url or len(url) > 2048:
+        return ""
+    if any(ch.isspace() or unicodedata.category(ch) == "Cc" for ch in url):
+        return ""
+    try:
+        parts = urlsplit(url)
+    except ValueError:
+        return ""
+    return url if parts.scheme.lower() in ("http", "https") and parts.netloc else ""
+
+
+def submission_info(recs: list[Any]) -> str:
+    """The authors and (http(s) only) url of the newest submission among `recs`, as plain text."""
+    subs = [(str(r.created), r.model.get("submission")) for r in recs if isinstance(r.model.get("submission"), dict)]
+    if not subs:
+        return ""
+    s = max(subs, key=lambda x: x[0])[1]
+    authors = s.get("authors") if isinstance(s.get("authors"), list) else []
+    text = ", ".join(str(a) for a in authors)
+    return ", ".join(x for x in (text, safe_url(s.get("url"))) if x)
+
+
 def _rank_key(row: Row) -> tuple:
     v = row.values["mean_corrupted"]
     return (0, v.value, row.model) if v.state == OK else (1 if v.state == FAILED else 2, 0.0, row.model)
@@ -243,10 +276,7 @@ def build_board(recs: list[Any], reference_model: str | None = DEFAULT_REFERENCE
         p = parameters_of(by_model[m])
         v["params"] = Value(MISSING) if p is None else Value(OK, float(p), _fmt_params(p))
         sub = any(is_submitted(r) for r in by_model[m])
-        info = ""
-        if sub:
-            s = next((r.model.get("submission") for r in by_model[m] if r.model.get("submission")), None) or {}
-            info = ", ".join(x for x in [", ".join(s.get("authors") or []), s.get("url") or ""] if x)
+        info = submission_info(by_model[m]) if sub else ""
         rows.append(Row(m, "submitted" if sub else "measured", v, info=info))
     rows.sort(key=_rank_key)
     for i, r in enumerate(rows, 1):
@@ -309,32 +339,37 @@ def run_rows(board: Board) -> list[dict[str, Value]]:
 
 
 # ------------------------------------------------------------------ Markdown
-def _md(s: str) -> str:
-    return str(s).replace("|", "\\|")
+_MD_PUNCT = re.compile(r"([\\`*_\[\](){}!|])")   # backslash-escaped: CommonMark and Python-Markdown agree
+
+
+def md_escape(text: Any) -> str:
+    """`text` as literal Markdown inline text: one line, HTML-escaped, no link, image, emphasis, code or cell break."""
+    one_line = "".join(" " if unicodedata.category(ch) in ("Cc", "Zl", "Zp") else ch for ch in str(text))
+    return html.escape(_MD_PUNCT.sub(r"\\\1", one_line), quote=True).replace("~", "&#126;")
 
 
 def md_table(columns: list[Column], rows: list[dict[str, Value]]) -> list[str]:
-    out = ["| " + " | ".join(_md(c.label) for c in columns) + " |",
+    out = ["| " + " | ".join(md_escape(c.label) for c in columns) + " |",
            "|" + "|".join(":---" if c.kind == "text" else "---:" for c in columns) + "|"]
     for r in rows:
-        out.append("| " + " | ".join(_md(r[c.key].text if c.key in r else "-") for c in columns) + " |")
+        out.append("| " + " | ".join(md_escape(r[c.key].text if c.key in r else "-") for c in columns) + " |")
     return out
 
 
 def board_markdown(b: Board, images: dict[str, str] | None = None) -> str:
-    out = [f"## {b.title}", ""]
-    out += [f"_{line}_  " for line in b.caption()]
+    out = [f"## {md_escape(b.title)}", ""]
+    out += [f"_{md_escape(line)}_  " for line in b.caption()]
     out[-1] = out[-1].rstrip()
     out.append("")
     out += md_table(b.columns, [r.values for r in b.rows])
     subs = [r for r in b.rows if r.provenance == "submitted"]
     if subs:
         out += ["", "Submitted rows (trajectories from their authors, scored by viobench with the same metrics): "
-                + "; ".join(f"{r.model}" + (f" ({_md(r.info)})" if r.info else "") for r in subs) + "."]
+                + "; ".join(md_escape(r.model + (f" ({r.info})" if r.info else "")) for r in subs) + "."]
     if b.notes:
-        out += ["", "Failures:", ""] + [f"- {_md(n)}" for n in b.notes]
+        out += ["", "Failures:", ""] + [f"- {md_escape(n)}" for n in b.notes]
     for label, path in (images or {}).items():
-        out += ["", f"![{label}]({path})"]
+        out += ["", f"![{md_escape(label)}]({path})"]
     out += ["", f"<details><summary>All {len(b.records)} runs of this board</summary>", ""]
     out += md_table(RUN_COLUMNS, run_rows(b))
     out += ["", "</details>", ""]
@@ -347,7 +382,7 @@ def to_markdown(boards: list[Board], reference: list[Any], images: dict[str, dic
 
     out = ["# viobench leaderboard", "",
            "Measured by viobench from result records"
-           + (f" ({', '.join(sources)})" if sources else "")
+           + (f" ({md_escape(', '.join(sources))})" if sources else "")
            + ". One board per dataset and protocol; boards are never mixed. The paper's own figures follow "
              "in a separate section: they were reported on real KITTI and are not re-run here, so they are "
              "never ranked with the measured rows.", ""]
@@ -356,6 +391,6 @@ def to_markdown(boards: list[Board], reference: list[Any], images: dict[str, dic
     for b in boards:
         out.append(board_markdown(b, (images or {}).get(b.slug)))
     if problems:
-        out += ["Skipped invalid record files:", ""] + [f"- {_md(p)}" for p in problems] + [""]
+        out += ["Skipped invalid record files:", ""] + [f"- {md_escape(p)}" for p in problems] + [""]
     out.append(reference_markdown(reference))
     return "\n".join(out)

@@ -2,8 +2,8 @@
 
     synthetic_records(models, conditions, sequences, seeds) -> [ResultRecord]
 
-Each record is a valid ResultRecord of schema v1, built the way the runner builds one (`runner.Cell`,
-`runner.failed_record`), with `dataset.checksum = "synthetic"` and deterministic metrics, so tests can
+Each record is a valid ResultRecord of schema v1, built the way the runner builds one (`cells.Cell`,
+`cell_record.failed_record`), with `dataset.checksum = "synthetic"` and deterministic metrics, so tests can
 compare what the leaderboard shows with what is stored. Never publish them.
 """
 
@@ -21,7 +21,8 @@ def synthetic_records(models: Iterable[str] = ("stereo-vo", "ukf-vio", "imu-only
                       seeds: Iterable[int] = (0,), source: str = "embedded-rendered", alignment: str = "se3",
                       fail: Iterable[tuple[str, str, str]] = ()) -> list[ResultRecord]:
     """Records of every model x condition x sequence x seed; `fail` lists (model, condition, sequence) to fail."""
-    from viobench.runner import Cell, failed_record
+    from viobench.cell_record import failed_record
+    from viobench.cells import Cell
 
     fail = set(fail)
     out = []

@@ -1,12 +1,13 @@
 """Loading result records for the leaderboard, each validated against `leaderboard/schema.json` on load.
 
-    load_sources(sources) -> Loaded                  records of results stores and entries folders
-    validate_schema(obj, where)                      RecordError naming the file and the JSON path
+    load_sources(sources, skip_invalid=False) -> Loaded   records of results folders and entries folders
+    validate_schema(obj, where)                           RecordError naming the file and the JSON path
 
-A source is either a results store (a folder with `records/`, as `viobench run --out` writes) or a folder of
+A source is either a results folder (a folder with `records/`, as `viobench run` writes) or a folder of
 record JSON files (`leaderboard/entries/`, the records the project publishes). Every file is checked twice:
 against the JSON Schema (draft 2020-12, with `jsonschema` when installed) and by
-`viobench.results.validate` (the record reader's own rules).
+`viobench.results.validate` (the record reader's own rules). With `skip_invalid` (what `viobench leaderboard`
+uses), a file that does not read, parse or validate is named in `Loaded.problems` and the others load.
 """
 
 from __future__ import annotations
@@ -41,6 +42,29 @@ def _validator():
     return cls(schema())
 
 
+MAX_MESSAGE = 300  # characters of a value quoted in a message (a 5 MB field must not make a 5 MB message)
+
+
+def clip(text: str, n: int = MAX_MESSAGE) -> str:
+    """`text`, cut to `n` characters with a note of how much was left out."""
+    return text if len(text) <= n else f"{text[:n]}... ({len(text) - n} more characters)"
+
+
+def schema_message(e: Any) -> str:
+    """A jsonschema error as one short line: sizes instead of a long value, the nearest alternative of a oneOf."""
+    if e.validator in ("oneOf", "anyOf") and e.context:
+        near = [c for c in e.context if c.validator != "type"] or list(e.context)
+        e = near[0]
+    inst, v = e.instance, e.validator_value
+    if e.validator in ("maxLength", "minLength") and isinstance(inst, str):
+        return f"{len(inst)} characters (expected {'at most' if e.validator == 'maxLength' else 'at least'} {v})"
+    if e.validator in ("maxItems", "minItems") and isinstance(inst, list):
+        return f"{len(inst)} items (expected {'at most' if e.validator == 'maxItems' else 'at least'} {v})"
+    if e.validator == "pattern" and isinstance(inst, str):
+        return f"{clip(repr(inst), 80)} does not match {v!r}"
+    return clip(e.message)
+
+
 def _path_text(path: Iterable[Any]) -> str:
     out = ""
     for p in path:
@@ -57,7 +81,7 @@ def validate_schema(obj: Any, where: str | Path | None = None) -> None:
             e = errors[0]
             more = f" (and {len(errors) - 1} more schema error(s))" if len(errors) > 1 else ""
             raise RecordError(where, f"does not match leaderboard/schema.json at {_path_text(e.absolute_path)}: "
-                                     f"{e.message}{more}")
+                                     f"{schema_message(e)}{more}")
     ResultRecord.from_dict(obj, where)
 
 
@@ -88,7 +112,7 @@ def record_files(source: str | Path) -> list[Path]:
 @dataclass
 class Loaded:
     records: list[ResultRecord] = field(default_factory=list)
-    problems: list[str] = field(default_factory=list)   # invalid files skipped (only with skip_invalid)
+    problems: list[str] = field(default_factory=list)   # invalid files skipped, each named (skip_invalid)
     sources: list[str] = field(default_factory=list)
     duplicates: int = 0                                 # the same cell hash met again (the first one kept)
 
@@ -96,7 +120,8 @@ class Loaded:
 def load_sources(sources: Iterable[str | Path] | None = None, *, skip_invalid: bool = False) -> Loaded:
     """Records of every source (default: `leaderboard/entries/`); the first file of a cell hash wins.
 
-    An invalid file raises RecordError naming it, unless `skip_invalid` (then it goes to `problems`)."""
+    An invalid file raises RecordError naming it, unless `skip_invalid`: then it goes to `problems` (its name
+    and what is wrong) and loading goes on."""
     out = Loaded()
     seen: set[str] = set()
     for src in (list(sources) if sources else [ENTRIES_DIR]):
@@ -104,10 +129,12 @@ def load_sources(sources: Iterable[str | Path] | None = None, *, skip_invalid: b
         for p in record_files(src):
             try:
                 rec = read_validated(p)
-            except RecordError as e:
+            except Exception as e:  # noqa: BLE001 - e.g. JSON nested too deep: still one named problem
+                err = e if isinstance(e, RecordError) else \
+                    RecordError(p, f"cannot be read as a record ({type(e).__name__}: {e})")
                 if not skip_invalid:
-                    raise
-                out.problems.append(str(e))
+                    raise err from None
+                out.problems.append(clip(str(err), 2 * MAX_MESSAGE))
                 continue
             if rec.cell_hash in seen:
                 out.duplicates += 1

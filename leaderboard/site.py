@@ -4,7 +4,8 @@
 
 Writes `<out>/LEADERBOARD.md` (Markdown; its images in `<out>/images/`), `<out>/index.html` (one
 self-contained file: the same tables and the same figures inline) — each file to a temporary name, then
-renamed.
+renamed. A record file that does not read, parse or validate never stops the build: it is named in
+`Site.problems` (and in both files, under "Skipped invalid record files"), and the other records are shown.
 """
 
 from __future__ import annotations
@@ -44,12 +45,11 @@ def _write(path: Path, data: bytes) -> None:
 
 
 def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Path = DEFAULT_OUT,
-                      reference_model: str | None = DEFAULT_REFERENCE, plots: bool = True,
-                      skip_invalid: bool = False) -> Site:
+                      reference_model: str | None = DEFAULT_REFERENCE, plots: bool = True) -> Site:
     from viobench.leaderboard.html import to_html
 
     out = Path(out)
-    loaded = load_sources(sources, skip_invalid=skip_invalid)
+    loaded = load_sources(sources, skip_invalid=True)
     boards = build_boards(loaded.records, reference_model)
     reference = load_reference()
     figures: dict[str, dict[str, tuple[str, bytes]]] = {}

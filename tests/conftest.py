@@ -15,6 +15,8 @@ _CACHE = Path(tempfile.mkdtemp(prefix="viobench-test-cache-"))
 os.environ["VIOBENCH_DATA"] = str(_CACHE)
 # ... nor the user's trained weights: learned models find none unless a test gives them some.
 os.environ["VIOBENCH_WEIGHTS"] = str(_CACHE / "weights")
+# ... nor its cache of file digests (dataset fingerprints of KITTI roots).
+os.environ["VIOBENCH_CACHE"] = str(_CACHE / "cache")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 

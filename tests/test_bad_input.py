@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from scipy.io import loadmat, savemat
@@ -161,10 +162,91 @@ def test_unreadable_image(tmp_path):
     root = mini(tmp_path)
     folder = root / "sequences" / "06" / "image_0"
     (folder / "000003.png").write_bytes(b"not a png")
-    seq = load_sequence(root, "06")  # lazy: only frame 0 is decoded up front
+    seq = load_sequence(root, "06")  # lazy: only frame 0's PNG header is read up front
     raises(seq.image, 3, path=folder / "000003.png", has=("cannot read or decode image",))
     (folder / "000000.png").write_bytes(b"")
     raises(load_sequence, root, "06", path=folder / "000000.png", has=("cannot read or decode",))
+
+
+def resize_frames(folder: Path, size: tuple[int, int], frames: range | None = None, colour: bool = False) -> None:
+    """Rewrite the PNGs of an image folder (all, or `frames`) resized to (width, height)."""
+    for k in frames if frames is not None else range(51):
+        png = folder / f"{k:06d}.png"
+        img = cv2.resize(cv2.imread(str(MINI / "sequences" / "06" / "image_0" / png.name), cv2.IMREAD_GRAYSCALE), size)
+        cv2.imwrite(str(png), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if colour else img)
+
+
+SIZE_RULE = "so that |2 cx - W| <= 0.25 W and |2 cy - H| <= 0.25 H"
+
+
+def test_image_size_contradicting_the_calibration(tmp_path, capsys):
+    """300x100 images under the 1226x370 calibration of 06: refused at load time, naming frame 0 and the size."""
+    root = mini(tmp_path)
+    folder = root / "sequences" / "06" / "image_0"
+    resize_frames(folder, (300, 100))
+    err = raises(load_sequence, root, "06", path=folder / "000000.png",
+                 has=("image is 300x100", f"P0 of {root / 'sequences' / '06' / 'calib.txt'} (line 1)",
+                      "principal point (601.9, 183.1)", "expected an image of about 1204x366",
+                      "width 964..1605, height 293..488", SIZE_RULE))
+    assert err.expected.startswith("an image of about 1204x366")
+    # the same pixels in a non-PNG file named .png are decoded instead of header-read, and refused alike
+    ok, jpg = cv2.imencode(".jpg", cv2.imread(str(folder / "000000.png"), cv2.IMREAD_GRAYSCALE))
+    (folder / "000000.png").write_bytes(jpg.tobytes())
+    raises(load_sequence, root, "06", path=folder / "000000.png", has=("image is 300x100", "about 1204x366"))
+    # the command line refuses it too
+    from viobench import cli
+
+    capsys.readouterr()
+    assert cli.main(["data", "info", "--root", str(root)]) == 2
+    assert f"{folder / '000000.png'}: image is 300x100" in capsys.readouterr().err
+    assert cli.main(["data", "verify", "--root", str(root), "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "06: FAILED" in out and "image is 300x100" in out and "about 1204x366" in out
+
+
+def test_image_size_limits_of_the_rule(tmp_path):
+    """Half resolution is refused; a 1241x376 image (KITTI 00-02) under the 04-10 calibration passes the rule."""
+    root = mini(tmp_path)
+    folder = root / "sequences" / "06" / "image_0"
+    resize_frames(folder, (613, 185))
+    raises(load_sequence, root, "06", path=folder / "000000.png", has=("image is 613x185", "about 1204x366"))
+    resize_frames(folder, (1241, 376))
+    assert load_sequence(root, "06").image_size == (1241, 376)
+
+
+def test_image_size_changing_within_a_sequence(tmp_path, capsys):
+    root = mini(tmp_path)
+    folder = root / "sequences" / "06" / "image_0"
+    resize_frames(folder, (300, 100), frames=range(7, 8))
+    seq = load_sequence(root, "06")  # frame 0 is right; frame 7 is checked when it is read
+    assert seq.image(6).shape == (370, 1226)
+    raises(seq.image, 7, path=folder / "000007.png",
+           has=("image is 300x100, unlike 000000.png", "expected 1226x370, one size for every image"))
+    from viobench import cli
+
+    assert cli.main(["data", "verify", "--root", str(root), "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "06: FAILED" in out and str(folder / "000007.png") in out and "expected 1226x370" in out
+
+
+def test_cameras_disagree_on_image_size(tmp_path):
+    root = mini(tmp_path)
+    sd = root / "sequences" / "06"
+    right = sd / "image_1"
+    shutil.copytree(sd / "image_0", right)
+    resize_frames(right, (300, 100))
+    raises(load_sequence, root, "06", path=right / "000000.png",
+           has=("image is 300x100", f"P1 of {sd / 'calib.txt'} (line 2)", "about 1204x366"))
+    resize_frames(right, (1241, 376))  # plausible for the calibration, but not the left camera's size
+    raises(load_sequence, root, "06", path=right / "000000.png",
+           has=("image_1 is 1241x376 but image_0 is 1226x370", str(sd / "image_0" / "000000.png"),
+                "expected 1226x370, one size for every camera"))
+    shutil.rmtree(right)
+    colour = sd / "image_2"
+    colour.mkdir()
+    resize_frames(colour, (300, 100), colour=True)
+    raises(load_sequence, root, "06", path=colour / "000000.png",
+           has=("image is 300x100", f"P2 of {sd / 'calib.txt'} (line 3)"))
 
 
 def test_npy_cache_errors(tmp_path):
@@ -176,6 +258,8 @@ def test_npy_cache_errors(tmp_path):
     raises(load_sequence, root, "06", path=npy, has=("float32", "uint8 (N, H, W)"))
     npy.write_bytes(b"garbage")
     raises(load_sequence, root, "06", path=npy, has=("cannot read decoded image cache",))
+    np.save(npy, np.zeros((51, 100, 300), np.uint8))  # a cache alone is checked against the calibration too
+    raises(load_sequence, root, "06", path=npy, has=("image is 300x100", "P0 of", "about 1204x366"))
 
 
 # ---------------------------------------------------------------- IMU .mat

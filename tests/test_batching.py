@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 
 from viobench import registry
-from viobench.batching import BatchTask, make_tasks, run_batch, supports_batching
+from viobench.cell_record import comparable_record
+from viobench.grid import LocalExecutor, make_cells, run_grid
 from viobench.registry import Estimate, register_model, unregister_model
-from viobench.runner import CellTask, LocalExecutor, comparable_record, make_cells, run_cell, run_grid
+from viobench.runner import run_cell, run_cells
+from viobench.tasks import BatchTask, CellTask, make_tasks, supports_batching
 from viobench.store import ResultStore
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
-CALLS: list[list] = []
+CALLS: list[list] = []  # the slots of each step_batch call, seen in this process (isolation "none")
 
 
 class Batcher:
@@ -110,14 +112,18 @@ def test_tasks_group_batch_capable_models():
 
 
 def test_different_lengths_and_covariances_equal_batch_one():
-    """Cells of different lengths in one SyncVectorEnv: a finished cell is held, never fed a new episode."""
+    """Cells of different lengths in one batch: a finished cell's slot is None, never fed a new episode; the
+    records equal batch size 1, in the runner's process and in the model's worker process alike."""
     cs = [cells("t-batch-some", ("none",), (0,), (0, 6))[0], cells("t-batch-some", ("blur",), (1,), (3, 15))[0],
           cells("t-batch-some", ("frame_omission",), (2,), (0, 9))[0]]
-    batched = run_batch(cs)
+    batched = run_cells(cs, isolation="none")
     assert [sum(c) for c in CALLS] == [3] * 6 + [2] * 3 + [1] * 3  # lockstep, finished slots masked out
-    for cell, rec in zip(cs, batched):
+    in_worker = run_cells(cs)
+    for cell, rec, rec_w in zip(cs, batched, in_worker):
         assert rec.ok and rec.timing["frames"] == (cell.frames[1] - cell.frames[0])
+        assert rec.timing["isolation"] == "none" and rec_w.timing["isolation"] == "process"
         same(rec, run_cell(cell))
+        same(rec_w, rec)
     assert batched[0].metrics.get("note", "").startswith("covariances given for some frames only")
 
 
@@ -150,7 +156,7 @@ def test_step_batch_exception_fails_the_running_cells():
 
     register_model("t-boom", override=True)(Boom)
     try:
-        recs = run_batch(cells("t-boom", ("none",), (0, 1)) + [cells("t-boom", ("none",), (2,), (40, 80))[0]])
+        recs = run_cells(cells("t-boom", ("none",), (0, 1)) + [cells("t-boom", ("none",), (2,), (40, 80))[0]])
     finally:
         unregister_model("t-boom")
     assert [r.status["frame"] for r in recs] == [4, 4, None]
@@ -163,10 +169,10 @@ def test_cli_batch(tmp_path, capsys):
 
     argv = ["run", "--model", "t-batch", "--corruption", "none,blur", "--seeds", "0,1", "--dataset", "kitti",
             "--root", str(MINI), "--sequences", "06", "--frames", "0:6", "--quiet", "--batch", "4"]
-    assert main(argv + ["--out", str(tmp_path / "a")]) == 0
+    assert main(argv + ["--results", str(tmp_path / "a"), "--isolation", "none"]) == 0
     assert "ran 4, skipped 0, failed 0" in capsys.readouterr().out
     assert CALLS and len(CALLS[0]) == 4
-    assert main(argv + ["--out", str(tmp_path / "a")]) == 0
+    assert main(argv + ["--results", str(tmp_path / "a")]) == 0
     assert "ran 0, skipped 4" in capsys.readouterr().out
     assert main(argv[:-1] + ["0", "--out", str(tmp_path / "b")]) == 2
     assert "--batch must be >= 1" in capsys.readouterr().err

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from viobench import cli
 from viobench.data import cache, embedded
-from viobench.data.odometry import load_sequence
+from viobench.data.odometry import CENTRE_TOL, load_sequence, read_calib
+
+MINI = Path(__file__).parent / "data" / "kitti_mini"
 
 
 @pytest.mark.parametrize("name", ["04", "07", "10"])
@@ -27,6 +31,41 @@ def test_layout_without_images_loads_through_the_kitti_reader(tmp_path, name):
     np.testing.assert_allclose(seq.imu.acc, embedded.imu_rows(name)[:, :3])
     np.testing.assert_allclose(seq.calib.T_cam0_imu, cache.T_cam0_imu(name), atol=1e-11)
     assert seq.image_size is None and seq.cameras == ()
+
+
+def test_shipped_calibrations_put_the_principal_point_near_the_centre(tmp_path):
+    """The figures of docs/DATA.md: |2 cx - W| / W <= 0.0214 and |2 cy - H| / H <= 0.0148 over P0..P3 of 00-10."""
+    rel = []
+    for name in embedded.SEQUENCES:
+        if not embedded.info(name).has_calib:
+            continue
+        f = tmp_path / f"calib_{name}.txt"
+        f.write_bytes(embedded.member(f"sequences/{name}/calib.txt"))
+        calib = read_calib(f)
+        w, h = cache.IMAGE_SIZE[name]
+        rel += [(abs(2 * cx - w) / w, abs(2 * cy - h) / h) for cx, cy in map(calib.principal_point, range(4))]
+    assert len(rel) == 10 * 4
+    worst_x, worst_y = np.max(rel, axis=0)
+    assert worst_x == pytest.approx(0.0214, abs=1e-4) and worst_y == pytest.approx(0.0148, abs=1e-4)
+    assert max(worst_x, worst_y) < CENTRE_TOL / 10  # the rule's margin
+    mini = read_calib(MINI / "sequences" / "06" / "calib.txt")  # the real files: 04-10's calibration
+    cx, cy = mini.principal_point(0)
+    assert (2 * cx - 1226) / 1226 == pytest.approx(-0.0181, abs=1e-4)
+    assert (2 * cy - 370) / 370 == pytest.approx(-0.0102, abs=1e-4)
+
+
+def test_embedded_layout_with_images_of_the_rendered_size_loads(tmp_path):
+    """The layout the cache writes, with images of the size it renders (placeholders), passes the size rule."""
+    cache.write_layout("04", tmp_path)
+    w, h = cache.IMAGE_SIZE["04"]
+    ok, png = cv2.imencode(".png", np.zeros((h, w), np.uint8))
+    for c in cache.RENDERED_CAMERAS:
+        folder = tmp_path / "sequences" / "04" / f"image_{c}"
+        folder.mkdir()
+        for k in range(embedded.info("04").frames):
+            (folder / f"{k:06d}.png").write_bytes(png.tobytes())
+    seq = load_sequence(tmp_path, "04")
+    assert seq.image_size == (1226, 370) and seq.cameras == (0, 1) and seq.image(270, 1).shape == (370, 1226)
 
 
 @pytest.mark.parametrize("name,lag_s", [("07", 0.0), ("10", 0.0), ("04", 0.06)])
@@ -132,6 +171,36 @@ def test_info_lists_unprepared_embedded_sequences(tmp_path, monkeypatch, capsys)
 def test_cli_reports_bad_arguments(capsys):
     assert cli.main(["data", "prepare", "--sequences", "42"]) == 2
     assert "unknown sequence '42'" in capsys.readouterr().err
+    assert cli.main(["data", "info", "--sequences", "11"]) == 2  # without --root: the embedded names
+    assert "unknown sequence '11'; embedded sequences are 00, 01" in capsys.readouterr().err
+
+
+def _root_with_11(tmp_path: Path) -> Path:
+    """kitti_mini with its sequence 06 renamed 11, plus a non-numeric sequence 'city-a' without images."""
+    root = Path(shutil.copytree(MINI, tmp_path / "r"))
+    (root / "sequences" / "06").rename(root / "sequences" / "11")
+    (root / "poses" / "06.txt").rename(root / "poses" / "11.txt")
+    (root / "imus" / "06.mat").rename(root / "imus" / "11.mat")
+    shutil.copytree(root / "sequences" / "11", root / "sequences" / "city-a", ignore=shutil.ignore_patterns("image_*"))
+    return root
+
+
+def test_info_and_verify_take_the_roots_own_names(tmp_path, capsys):
+    root = str(_root_with_11(tmp_path))
+    assert cli.main(["data", "info", "--root", root, "--sequences", "11"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[3:]]
+    assert [r[0] for r in rows] == ["11"] and rows[0][1] == "51" and rows[0][6] == "1226x370" and rows[0][7] == "kitti"
+    assert cli.main(["data", "info", "--root", root]) == 0
+    names = [line.split()[0] for line in capsys.readouterr().out.splitlines()[3:] if not line.startswith(" ")]
+    assert names == ["11", "city-a"]
+    assert cli.main(["data", "verify", "--root", root, "--sequences", "11,city-a", "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["11: ok", "city-a: ok"]
+    assert cli.main(["data", "verify", "--root", root, "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["11: ok", "city-a: ok"]
+    for cmd in ("info", "verify"):
+        assert cli.main(["data", cmd, "--root", root, "--sequences", "11,04"]) == 2
+        err = capsys.readouterr().err
+        assert f"{Path(root) / 'sequences'}: no sequence '04' (expected one of 11, city-a)" in err, err
 
 
 def test_default_root_honours_the_environment(monkeypatch, tmp_path):

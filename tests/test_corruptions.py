@@ -17,6 +17,7 @@ from gymnasium.utils.env_checker import check_env
 import viobench.corruptions as vc
 import viobench.env  # noqa: F401  (registers viobench/KITTI-v0)
 from viobench.env import ENV_ID, make_kitti_env
+from viobench.registry import PluginError, PluginWarning
 from synthetic import make_sequence
 
 BUILTINS = ["occlusion", "blur", "frame_omission", "imu_noise", "imu_dropout"]
@@ -343,6 +344,90 @@ def test_third_party_corruption_by_entry_point(seq, monkeypatch):
         assert np.array_equal(hazy, clean // 2)
     finally:
         vc.unregister_corruption("haze")
+
+
+class _StubEntryPoint:
+    """A `viobench.corruptions` entry point without a distribution, whose load runs `load`."""
+
+    group = vc.ENTRY_POINT_GROUP
+
+    def __init__(self, name, value, load):
+        self.name, self.value, self._load = name, value, load
+
+    def load(self):
+        return self._load()
+
+
+@pytest.fixture
+def corruption_plugins(monkeypatch):
+    """Serve the given stub entry points for `viobench.corruptions`; forget them (and what they did) afterwards."""
+    import importlib.metadata
+
+    from viobench.corruptions.registry import reload_entry_points
+
+    served = []
+    real = importlib.metadata.entry_points
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda **kw: list(served) if kw.get("group") == vc.ENTRY_POINT_GROUP else real(**kw))
+    before = set(vc.list_corruptions())
+    reload_entry_points()
+    yield served.extend
+    monkeypatch.undo()
+    reload_entry_points()
+    for n in set(vc.list_corruptions()) - before:
+        vc.unregister_corruption(n)
+
+
+def _raise(exc):
+    raise exc
+
+
+def test_broken_corruption_plugin_warns_and_breaks_nothing_else(seq, corruption_plugins):
+    corruption_plugins([_StubEntryPoint("smog", "tp_smog:Smog", lambda: _raise(ImportError("no module tp_smog"))),
+                        _StubEntryPoint("haze", "test_corruptions:_Haze", lambda: _Haze)])
+    with pytest.warns(PluginWarning, match=r"skipped the corruption plugin entry point smog = "
+                      r"tp_smog:Smog of module 'tp_smog' \(no distribution\): it failed to load: ImportError: "
+                      r"no module tp_smog; asking for corruption 'smog' raises this error"):
+        names = vc.list_corruptions()
+    assert set(BUILTINS) | {"haze"} <= set(names) and "smog" not in names
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PluginWarning)
+        vc.list_corruptions()  # skipped once: no second warning
+        clean = make_kitti_env(seq, corruption="blur").reset(seed=0)[0]["image"]
+    assert np.array_equal(clean, make_kitti_env(seq, corruption="blur").reset(seed=0)[0]["image"])
+    for ask in (vc.get_corruption, vc.make_config, lambda n: make_kitti_env(seq, corruption=n)):
+        with pytest.raises(PluginError, match=r"corruption 'smog' comes from the corruption plugin "
+                           r"entry point smog = tp_smog:Smog .*ImportError: no module tp_smog") as e:
+            ask("smog")
+        assert isinstance(e.value.__cause__, ImportError)
+    with pytest.raises(KeyError, match=r"unknown corruption 'smug'.*skipped plugins: entry point smog"):
+        vc.get_corruption("smug")
+
+
+def test_clashing_corruption_plugin_names_itself_and_keeps_the_builtin(corruption_plugins):
+    builtin = vc.get_corruption("blur").cls
+
+    def registers_occlusion():
+        vc.register_corruption("occlusion")(_Haze)
+        return _Haze
+
+    corruption_plugins([_StubEntryPoint("blur", "tp_blur:Blur", lambda: _Haze),
+                        _StubEntryPoint("fog2", "tp_fog:Fog", registers_occlusion)])
+    with pytest.warns(PluginWarning) as caught:
+        vc.list_corruptions()
+    messages = [str(w.message) for w in caught if issubclass(w.category, PluginWarning)]
+    assert len(messages) == 2, messages
+    assert ("skipped the corruption plugin entry point blur = tp_blur:Blur of module 'tp_blur' (no distribution): "
+            "it registers corruption 'blur', which is already registered (by viobench.corruptions.image."
+            ) in messages[0]
+    assert "that one is kept; everything else works" in messages[0]
+    assert "entry point fog2 = tp_fog:Fog" in messages[1] and "it registers corruption 'occlusion'" in messages[1]
+    assert vc.get_corruption("blur").cls is builtin and vc.get_corruption("occlusion").cls is not _Haze
+    with pytest.raises(PluginError, match="corruption 'fog2' comes from the corruption plugin"):
+        vc.get_corruption("fog2")
+    with pytest.raises(ValueError, match=r"corruption 'blur' is already registered \(by viobench.corruptions"
+                       r".image.\w+\); pass replace=True"):
+        vc.register_corruption("blur")(_Haze)
 
 
 def test_preview_writes_one_png_per_corruption_and_a_grid(tmp_path):

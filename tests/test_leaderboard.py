@@ -3,6 +3,7 @@ boards per dataset/protocol, the reference section apart and unranked."""
 
 from __future__ import annotations
 
+import html as _html
 import json
 import math
 import re
@@ -86,16 +87,21 @@ def html_rows(path: Path, cls: str) -> list[tuple[dict, dict]]:
     return [row for c, rows in p.tables if cls in c.split() for row in rows if row[1]]
 
 
+def md_text(s: str) -> str:
+    """What a Markdown reader sees of escaped inline text: backslash escapes and HTML entities resolved."""
+    return _html.unescape(re.sub(r"\\(.)", r"\1", s))
+
+
 def md_board(text: str) -> tuple[list[str], list[list[str]]]:
     """The header and rows of the first leaderboard table (the one whose header starts with Rank)."""
     lines = text.splitlines()
     i = next(k for k, ln in enumerate(lines) if ln.startswith("| Rank |"))
-    head = [c.strip() for c in lines[i].strip("|").split(" | ")]
+    head = [md_text(c.strip()) for c in lines[i].strip("|").split(" | ")]
     rows = []
     for ln in lines[i + 2:]:
         if not ln.startswith("|"):
             break
-        rows.append([c.strip() for c in ln.strip().strip("|").split(" | ")])
+        rows.append([md_text(c.strip()) for c in ln.strip().strip("|").split(" | ")])
     return head, rows
 
 
@@ -111,7 +117,7 @@ def grid(tmp_path_factory):
     recs = synthetic_records(MODELS, CONDITIONS, SEQS, seeds=(0, 1))
     store = make_store(tmp / "store", recs)
     out = tmp / "out"
-    assert run_cli(["leaderboard", "--store", str(store), "--out", str(out)]) == 0
+    assert run_cli(["leaderboard", "--results", str(store), "--out", str(out)]) == 0
     return recs, out
 
 
@@ -258,7 +264,8 @@ def test_schema_is_draft_2020_12_and_entries_validate():
 
 def test_synthetic_and_runner_records_match_the_schema(tmp_path):
     from viobench.leaderboard.records import validate_schema
-    from viobench.runner import Cell, failed_record
+    from viobench.cell_record import failed_record
+    from viobench.cells import Cell
 
     for r in synthetic_records(MODELS[:1], ("none",), ("04",)):
         validate_schema(r.to_dict())
@@ -288,14 +295,54 @@ def test_invalid_record_is_refused_with_file_and_field(tmp_path, mutate, where):
     assert loaded.records == [] and len(loaded.problems) == 1
 
 
-def test_cli_errors_name_the_bad_file(tmp_path, capsys):
+def test_corrupt_records_are_named_and_the_build_goes_on(tmp_path, capsys):
+    recs = synthetic_records(MODELS[:2], ("none", "blur"), ("04", "07"))
+    store = make_store(tmp_path / "store", recs)
+    files = sorted((store / "records").glob("*.json"))
+    truncated, invalid = files[0], files[-1]
+    truncated.write_text(truncated.read_text(encoding="utf-8")[:200], encoding="utf-8")  # cut mid-write
+    d = json.loads(invalid.read_text(encoding="utf-8"))
+    d["status"]["state"] = "maybe"
+    invalid.write_text(json.dumps(d), encoding="utf-8")
+    out = tmp_path / "o"
+    assert run_cli(["leaderboard", "--results", str(store), "--out", str(out), "--no-plots"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: skipped {truncated}: not valid JSON" in err
+    assert f"warning: skipped {invalid}: does not match leaderboard/schema.json at status.state" in err
+    assert "2 record file(s) skipped" in err
+    md = (out / "LEADERBOARD.md").read_text(encoding="utf-8")
+    page = (out / "index.html").read_text(encoding="utf-8")
+    for f in (truncated, invalid):  # named in both files, not dropped silently
+        assert str(f) in md_text(md) and _html.escape(str(f)) in page
+    # every other record is on the board
+    assert md.count("| measured |") == len(recs) - 2
+    assert {a["data-model"] for a, _ in html_rows(out / "index.html", "leaderboard")} == set(MODELS[:2])
+    # --strict: the same files written, exit status 1; --store is the deprecated spelling of --results
+    (out / "index.html").unlink()
+    assert run_cli(["leaderboard", "--store", str(store), "--out", str(out), "--no-plots", "--strict"]) == 1
+    err = capsys.readouterr().err
+    assert "--store is deprecated here, use --results" in err and str(truncated) in err
+    assert (out / "index.html").is_file()
+
+
+def test_a_record_over_the_limits_is_skipped_with_a_short_warning(tmp_path):
+    from viobench.leaderboard.site import write_leaderboard
+
+    recs = synthetic_records(MODELS[:1], ("none",), ("04",))
     folder = tmp_path / "entries"
     folder.mkdir()
-    (folder / "broken.json").write_text("{not json", encoding="utf-8")
-    assert run_cli(["leaderboard", "--store", str(folder), "--out", str(tmp_path / "o"), "--no-plots"]) == 2
-    err = capsys.readouterr().err
-    assert "broken.json" in err and "not valid JSON" in err
-    assert not (tmp_path / "o" / "index.html").exists()
+    d = recs[0].to_dict()
+    d["model"].update(source="submitted", submission={"name": "big", "authors": ["x" * 5_000_000],
+                                                      "description": "d", "dataset": "embedded-rendered"})
+    (folder / "big.json").write_text(json.dumps(d), encoding="utf-8")
+    (folder / "ok.json").write_text(json.dumps(synthetic_records(MODELS[1:2], ("none",), ("04",))[0].to_dict()),
+                                    encoding="utf-8")
+    site = write_leaderboard([folder], tmp_path / "out", plots=False)
+    (p,) = site.problems
+    assert p.startswith(str(folder / "big.json")) and "5000000 characters (expected at most 512)" in p
+    assert len(p) < 1000
+    assert [r.model for b in site.boards for r in b.rows] == [MODELS[1]]
+    assert site.html.stat().st_size < 200_000 and site.markdown.stat().st_size < 100_000
 
 
 def test_schema_file_is_in_the_package():

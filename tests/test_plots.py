@@ -140,3 +140,34 @@ def test_ground_truth_of_the_embedded_dataset(tmp_path):
         ground_truth(None, "kitti", "04")
     with pytest.raises(ValueError, match="no ground truth"):
         ground_truth(str(tmp_path), "kitti", "04")
+
+
+def _viobench_imports(module: str) -> set[str]:
+    """Every viobench module a module imports, at module level or inside functions."""
+    import ast
+    import importlib.util
+
+    tree = ast.parse(Path(importlib.util.find_spec(module).origin).read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("viobench"):
+            out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("viobench")}
+    return out
+
+
+def test_imports_point_one_way_report_to_plots_to_labels():
+    assert "viobench.plots" in _viobench_imports("viobench.report")
+    assert not {m for m in _viobench_imports("viobench.plots") if m.startswith("viobench.report")}
+    assert _viobench_imports("viobench.labels") <= {"viobench.corruptions", "viobench.corruptions.get_corruption"}
+    for m in ("viobench.tables", "viobench.labels"):
+        assert not {i for i in _viobench_imports(m) if i.startswith(("viobench.report", "viobench.plots"))}
+
+
+def test_labels():
+    from viobench.labels import paper_level, slug
+
+    assert slug("fig4", "m/x y", "", "embedded-rendered, frames 0:60", "se3") == \
+        "fig4_m-x-y_embedded-rendered--frames-0-60_se3"
+    assert paper_level("blur") == 3 and paper_level("no-such-corruption") is None

@@ -105,10 +105,10 @@ def test_vision_only_and_concat_use_constant_velocity(weights):
 
 def test_untrained_fails_clearly(tmp_path, monkeypatch):
     monkeypatch.setenv("VIOBENCH_WEIGHTS", str(tmp_path))
-    monkeypatch.setattr(L, "PACKAGE_WEIGHTS", tmp_path / "none")
-    rec = run_cell(_cell("proposed", {}))
+    monkeypatch.setattr(L, "PACKAGE_WEIGHTS", tmp_path / "none")  # in this process: so the model runs here
+    rec = run_cell(_cell("proposed", {}), isolation="none")
     assert not rec.ok and "viobench train --model proposed" in rec.status["reason"]
-    rec = run_cell(_cell("proposed", {"weights": str(tmp_path / "missing.pt")}))
+    rec = run_cell(_cell("proposed", {"weights": str(tmp_path / "missing.pt")}))  # in its worker process
     assert not rec.ok and "does not exist" in rec.status["reason"]
 
 

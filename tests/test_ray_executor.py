@@ -6,7 +6,9 @@ message that says how to install it."""
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,8 @@ import pytest
 
 from viobench import registry
 from viobench.registry import Estimate, register_model, unregister_model
-from viobench.runner import comparable_record, make_cells, run_grid
+from viobench.cell_record import comparable_record
+from viobench.grid import make_cells, run_grid
 from viobench.store import ResultStore
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
@@ -46,8 +49,15 @@ class ImageSpeed:
         return np.array([0.0, 0.0, 0.5 + level / 255.0, *(0.1 * gyro)])
 
 
+def kill_the_runner() -> None:
+    """Kill the process that runs the cell (the Ray worker: the model's worker process's parent), as an
+    out-of-memory kill of a Ray worker would; the model's own process then dies with it."""
+    os.kill(os.getppid(), signal.SIGKILL)
+    time.sleep(30)
+
+
 class DiesOnce:
-    """Kills its worker process on the first attempt (a marker file remembers), then runs like Arc."""
+    """Kills its cell's Ray worker on the first attempt (a marker file remembers), then runs like Arc."""
 
     def __init__(self, marker: str = ""):
         self.marker = marker
@@ -58,12 +68,22 @@ class DiesOnce:
     def step(self, obs):
         if self.marker and not os.path.exists(self.marker):
             Path(self.marker).write_text("died once\n")
-            os._exit(1)
+            kill_the_runner()
         self.k += 1
         return np.array([0.0, 0.0, 1.0, 0.0, 0.01, 0.0])
 
 
 class AlwaysDies:
+    def reset(self, info, seed):
+        pass
+
+    def step(self, obs):
+        kill_the_runner()
+
+
+class Exits:
+    """Ends its own (model) process: the cell's failure, which no Ray retry repeats."""
+
     def reset(self, info, seed):
         pass
 
@@ -82,7 +102,7 @@ class Batched(ImageSpeed):
 
 
 MODELS = {"r-arc": Arc, "r-image": ImageSpeed, "r-dies-once": DiesOnce, "r-always-dies": AlwaysDies,
-          "r-batched": Batched}
+          "r-exits": Exits, "r-batched": Batched}
 
 
 @pytest.fixture(autouse=True)
@@ -143,8 +163,8 @@ def test_a_worker_death_is_retried_and_the_grid_completes(ray_local, tmp_path):
     marker = tmp_path / "died"
     cells = make_cells(["r-dies-once"], ["none"], sequences=["06"], dataset="kitti", root=MINI, frames=(0, 6),
                        model_config={"marker": str(marker)}, progress=False)
-    cells += make_cells(["r-always-dies", "r-arc"], ["none"], sequences=["06"], dataset="kitti", root=MINI,
-                        frames=(0, 6), progress=False)
+    cells += make_cells(["r-always-dies", "r-arc", "r-exits"], ["none"], sequences=["06"], dataset="kitti",
+                        root=MINI, frames=(0, 6), progress=False)
     s = run_grid(cells, tmp_path / "out", RayExecutor(max_retries=1), progress=False)
     by = {r.model["name"]: r for r in s.records}
     assert marker.read_text() == "died once\n"  # the first attempt did die
@@ -152,7 +172,9 @@ def test_a_worker_death_is_retried_and_the_grid_completes(ray_local, tmp_path):
     assert by["r-arc"].ok
     dead = by["r-always-dies"]
     assert not dead.ok and dead.status["error_type"] == "WorkerDied" and "died 2 times" in dead.reason
-    assert len(_records(tmp_path / "out")) == 3
+    exited = by["r-exits"]
+    assert exited.status["error_type"] == "WorkerExited" and "exited with status 1" in exited.reason
+    assert len(_records(tmp_path / "out")) == 4
 
 
 def test_interrupted_driver_leaves_a_consistent_store_and_rerun_runs_only_missing(ray_local, tmp_path):

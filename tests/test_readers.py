@@ -14,10 +14,10 @@ from scipy.io import loadmat
 from viobench.data.checks import (best_imu_lag, gt_angular_rate_imu, mean_gyro_per_interval,
                                   yaw_rate_correlation, yaw_rate_residual_rms)
 from viobench.data.drives import ODOMETRY_DRIVES, RawDrive, raw_drive
-from viobench.data.errors import MissingImuError
+from viobench.data.errors import DataError, MissingImuError
 from viobench.data.imu_mat import mat_timestamps
-from viobench.data.odometry import (list_sequences, load_sequence, read_calib, read_calib_imu, read_poses,
-                                    read_times)
+from viobench.data.odometry import (list_sequences, load_sequence, png_size, read_calib, read_calib_imu,
+                                    read_poses, read_times, resolve_sequences)
 from viobench.data.oxts import load_raw_imu, parse_stamp, read_stamps
 from viobench.data.raw_calib import read_raw_calibration
 from viobench.data.text import read_key_values, read_table
@@ -112,6 +112,28 @@ def test_list_sequences(tmp_path):
     for name in ("10", "04"):
         (root / "sequences" / name / "times.txt").write_text("0\n")
     assert list_sequences(root) == ["04", "10"]
+
+
+def test_resolve_sequences(tmp_path):
+    root = tmp_path / "r"
+    for name in ("04", "11", "city-a"):
+        (root / "sequences" / name).mkdir(parents=True)
+        (root / "sequences" / name / "times.txt").write_text("0\n")
+    assert resolve_sequences(root) == ["04", "11", "city-a"]
+    assert resolve_sequences(root, "11, city-a,4,") == ["11", "city-a", "04"]  # '4' finds '04'
+    with pytest.raises(DataError) as ei:
+        resolve_sequences(root, "11,12")
+    assert str(ei.value) == f"{root / 'sequences'}: no sequence '12' (expected one of 04, 11, city-a)"
+
+
+def test_png_size_reads_the_header_only(tmp_path):
+    png = MINI / "sequences" / "06" / "image_0" / "000000.png"
+    assert png_size(png) == (1226, 370)
+    head = tmp_path / "head.png"
+    head.write_bytes(png.read_bytes()[:24])  # the header alone: no pixels to decode
+    assert png_size(head) == (1226, 370)
+    head.write_bytes(b"GIF89a" + png.read_bytes()[6:24])
+    assert png_size(head) is None
 
 
 def test_root_without_images_or_imu():

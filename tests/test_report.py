@@ -254,18 +254,20 @@ def test_stdout_and_cli(store_out, capsys):
 
     ap = argparse.ArgumentParser()
     add_parser(ap.add_subparsers(dest="command"))
-    args = ap.parse_args(["report", "--out", str(store_out), "--format", "md,csv", "--model", "ukf-vio",
+    args = ap.parse_args(["report", "--results", str(store_out), "--format", "md,csv", "--model", "ukf-vio",
                           "--no-plots"])
     assert args.func(args) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    assert "warning" not in captured.err  # a healthy store: nothing to warn about
     assert "### Methods on the clean run" in text and "Degradation of ukf-vio" in text
     assert "Degradation of stereo-vo" not in text
     files = {p.suffix for p in (store_out / "report/tables").iterdir()}
     assert files == {".md", ".csv"}  # the report folder was replaced whole: no stale .tex
     assert not list(store_out.glob(".report*"))
     with pytest.raises(ValueError, match="unknown"):
-        ap.parse_args(["report", "--out", str(store_out), "--format", "html"]).func(
-            ap.parse_args(["report", "--out", str(store_out), "--format", "html"]))
+        ap.parse_args(["report", "--results", str(store_out), "--format", "html"]).func(
+            ap.parse_args(["report", "--results", str(store_out), "--format", "html"]))
     with pytest.raises(ValueError, match="no records of model"):
         from viobench.report import write_report
         write_report(store_out, model="nope", plots=False)
@@ -316,3 +318,50 @@ def test_frame_slices_get_their_own_tables():
 
     texts = {("frames 0:60" in to_markdown(t)): to_markdown(t) for t in methods}
     assert "123" in texts[True] and "123" not in texts[False]
+
+
+def _parser():
+    import argparse
+
+    from viobench.cli_report import add_parser
+
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers(dest="command"))
+    return ap
+
+
+def _cli(argv):
+    args = _parser().parse_args(argv)
+    return args, args.func(args)
+
+
+def test_out_is_a_deprecated_spelling_of_results(tmp_path, capsys):
+    ap = _parser()
+    assert ap.parse_args(["report"]).results == "results"
+    assert "deprecated" not in capsys.readouterr().err
+    args = ap.parse_args(["report", "--out", str(tmp_path)])
+    assert args.results == str(tmp_path)
+    assert "--out is deprecated here, use --results" in capsys.readouterr().err
+
+
+def test_unreadable_records_are_named_on_stderr_every_time(tmp_path, capsys):
+    with ResultStore(tmp_path) as st:
+        for seq in SEQUENCES:
+            st.add(make_record("m", "none", seq, 0))
+    bad = {seq: tmp_path / "records" / f"{make_record('m', 'none', seq, 0).cell_id}.json" for seq in ("07", "10")}
+    bad["07"].write_text(bad["07"].read_text()[:100])                      # truncated
+    bad["10"].write_text(bad["10"].read_text().replace('"schema_version": 1', '"schema_version": 7'))
+    for run in (1, 2):  # the first report drops their rows; the second still finds and names the files
+        _, rc = _cli(["report", "--results", str(tmp_path), "--no-plots", "--format", "md"])
+        out, err = capsys.readouterr()
+        assert rc == 0, run
+        for seq, p in bad.items():
+            assert err.count(str(p)) == 1, (run, seq, err)
+        assert f"{bad['07']}: not valid JSON" in err and f"{bad['10']}: schema_version 7 is newer" in err
+        assert "2 record file(s) could not be read and are not in the report" in err
+        assert err.count("viobench: warning: unreadable record") == 2
+        header, rows, _ = md_table(out, "Methods")
+        assert {h.split()[0] for h in header[1:]} == {"04", "mean"}  # 07 and 10: not in the report
+        assert close(float(rows["m"][0]), value("m", "none", "04", 0, "ate_trans_m"))
+        readme = (tmp_path / "report" / "README.md").read_text()
+        assert str(bad["07"]) in readme and str(bad["10"]) in readme

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -17,15 +18,34 @@ import pytest
 from viobench import registry
 from viobench.registry import Estimate, SequenceInfo, register_model, unregister_model
 from viobench.results import read_record
-from viobench.runner import (Cell, LocalExecutor, dataset_checksum, expand_corruptions, make_cells,
-                             parse_frames, run_cell, run_grid)
+from viobench.grid import LocalExecutor, run_grid
+from viobench.runner import Cell, dataset_checksum, expand_corruptions, make_cells, parse_frames, run_cell
 from viobench.store import ResultStore
 from viobench.trajectory_io import read_kitti, read_tum
 
 DATA = Path(__file__).parent / "data"
 MINI = DATA / "kitti_mini"
 OBS_KEYS = {"image", "image_valid", "imu", "imu_mask", "imu_t", "t", "index"}
-SEEN: dict[str, list] = {}
+SPY_DIR = "VIOBENCH_TEST_SPY_DIR"  # where Spy, in the model's worker process, writes what it was given
+
+
+def _spy_log(tag: str, item) -> None:
+    with open(Path(os.environ[SPY_DIR]) / f"{tag}.pkl", "ab") as f:
+        pickle.dump(item, f)
+
+
+def seen(tag: str = "spy") -> list:
+    """What the Spy models tagged `tag` were given, in order, across worker processes."""
+    path = Path(os.environ[SPY_DIR]) / f"{tag}.pkl"
+    out = []
+    if path.exists():
+        with open(path, "rb") as f:
+            while True:
+                try:
+                    out.append(pickle.load(f))
+                except EOFError:
+                    break
+    return out
 
 
 def _arc(dt: float = 0.1) -> np.ndarray:
@@ -40,10 +60,10 @@ class Spy:
         self.tag = tag
 
     def reset(self, info, seed):
-        SEEN.setdefault(self.tag, []).append(("reset", info, seed))
+        _spy_log(self.tag, ("reset", info, seed))
 
     def step(self, obs):
-        SEEN[self.tag].append(("step", dict(obs)))
+        _spy_log(self.tag, ("step", dict(obs)))
         return Estimate(_arc(), np.eye(6) * 0.01)
 
 
@@ -76,14 +96,14 @@ class Exit:
 
 
 @pytest.fixture(autouse=True)
-def models():
+def models(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv(SPY_DIR, str(tmp_path_factory.mktemp("spy")))
     registry.list_models()  # built-ins first
     names = {"t-spy": Spy, "t-fail": FailAt5, "t-nan": NaNAt3, "t-exit": Exit}
     for n, cls in names.items():
         register_model(n, override=True)(cls)
     register_model("t-stereo", requires=("stereo",), override=True)(Spy)
     register_model("t-imu", requires=("imu",), override=True)(Spy)
-    SEEN.clear()
     yield
     for n in [*names, "t-stereo", "t-imu"]:
         unregister_model(n)
@@ -153,7 +173,7 @@ def test_run_cell_scores_without_showing_ground_truth(tmp_path):
     cell = mini_cell(corruption="all")
     rec = run_cell(cell, tmp_path)
     assert rec.ok, rec.status
-    calls = SEEN["spy"]
+    calls = seen()
     kind, info, seed = calls[0]
     assert kind == "reset" and seed == 0 and isinstance(info, SequenceInfo)
     names = {f.name for f in dataclasses.fields(info)}
@@ -197,7 +217,7 @@ def test_non_finite_estimate_fails_the_cell(tmp_path):
 def test_missing_requirements_are_refused_clearly(tmp_path):
     rec = run_cell(mini_cell("t-stereo"))
     assert not rec.ok and "requires stereo" in rec.reason and "image_1" in rec.reason
-    assert "spy" not in SEEN  # refused before the model was built
+    assert not seen()  # refused before the model was built
     no_imu = tmp_path / "no_imu"
     (no_imu / "sequences").mkdir(parents=True)
     (no_imu / "sequences" / "06").symlink_to(MINI / "sequences" / "06")
@@ -233,7 +253,9 @@ def test_a_dying_worker_fails_only_its_cell(tmp_path):
     s = run_grid(cells, tmp_path, LocalExecutor(2), progress=False)
     by_model = {(r.model["name"], r.corruption["spec"]): r for r in s.records}
     assert len(by_model) == 3
-    assert by_model[("t-exit", "none")].status["error_type"] == "WorkerDied"
+    died = by_model[("t-exit", "none")]
+    assert died.status["error_type"] == "WorkerExited" and "exited with status 3" in died.reason
+    assert died.status["frame"] == 0
     assert by_model[("t-spy", "none")].ok and by_model[("t-spy", "blur")].ok
 
 
@@ -241,7 +263,7 @@ _DRIVER = """
 import sys, time
 import numpy as np
 from viobench.registry import register_model
-from viobench.runner import make_cells, run_grid, LocalExecutor
+from viobench.grid import make_cells, run_grid, LocalExecutor
 
 @register_model("t-slow")
 class Slow:
@@ -300,7 +322,7 @@ def test_embedded_04_with_stereo(prepared_04, tmp_path):
     assert rec.dataset["source"] == "embedded-rendered" and rec.env["stereo"] is True
     assert rec.dataset["checksum"] == cache.read_manifest(prepared_04, "04")["checksum"]
     assert dataset_checksum("embedded", None, "04") == rec.dataset["checksum"]
-    steps = [c[1] for c in SEEN["spy"][1:]]
+    steps = [c[1] for c in seen()[1:]]
     assert set(steps[0]) == OBS_KEYS | {"image_right"}
     assert read_record(tmp_path / "records" / f"{rec.cell_id}.json").cell_hash == rec.cell_hash
 

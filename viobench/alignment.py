@@ -58,10 +58,14 @@ class Alignment:
                 "translation": np.asarray(self.translation, dtype=float).tolist()}
 
 
+class DegenerateAlignment(ValueError):
+    """The positions leave the alignment undetermined (all on one spot, or on one line for se3/sim3)."""
+
+
 def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares ``(R, t, s)`` minimising ``sum ||y_i - (s R x_i + t)||^2`` for point sets (N, 3).
 
-    Raises ValueError when the points are degenerate (fewer than two non-zero singular values of the
+    Raises DegenerateAlignment (a ValueError) when the points are degenerate (fewer than two non-zero singular values of the
     cross-covariance, e.g. all points on one spot).
     """
     x = np.asarray(x, dtype=float)
@@ -77,7 +81,7 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = False) -> tuple[np.
     cov = yc.T @ xc / n                                      # eq. 38
     u, d, vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < m - 1:
-        raise ValueError("degenerate point set: Umeyama alignment is not possible")
+        raise DegenerateAlignment("degenerate point set: Umeyama alignment is not possible")
     S = np.eye(m)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:           # keep a right-handed rotation
         S[m - 1, m - 1] = -1.0

@@ -14,7 +14,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from viobench.results import jsonable
 
@@ -150,43 +150,24 @@ def parse_severity(v: int | str | None) -> int | None:
 
 def dataset_checksum(dataset: str, root: str | Path | None, sequence: str) -> str:
     """The checksum of a sequence's data: the manifest's when it has one (the embedded dataset always does),
-    else `fingerprint:<sha256>` over times.txt, calib files, the pose file, the IMU .mat and the names and
-    sizes of the image files (cheap: it reads no image)."""
+    else `fingerprint:<sha256>` over times.txt, calib files, the pose file, the IMU .mat and the contents of
+    the image files (`viobench.data.fingerprint`: each file is read once, its digest cached)."""
     from viobench.data import cache
+    from viobench.data.fingerprint import sequence_fingerprint
     from viobench.data.odometry import read_manifest
 
     root = Path(cache.default_root() if root is None else root).expanduser()
-    seq_dir = root / "sequences" / sequence
-    _, checksum = read_manifest(seq_dir / "manifest.json")
-    if checksum:
-        return checksum
-    h = hashlib.sha256()
-    for rel in (f"sequences/{sequence}/times.txt", f"sequences/{sequence}/calib.txt",
-                f"sequences/{sequence}/calib_imu.txt", f"poses/{sequence}.txt", f"imus/{sequence}.mat"):
-        p = root / rel
-        h.update(rel.encode())
-        h.update(cache.sha256_file(p).encode() if p.is_file() else b"-")
-    for d in sorted(seq_dir.glob("image_*")):
-        if d.is_dir():
-            for f in sorted(d.iterdir()):
-                h.update(f"{d.name}/{f.name}:{f.stat().st_size}".encode())
-    return "fingerprint:" + h.hexdigest()
+    _, checksum = read_manifest(root / "sequences" / sequence / "manifest.json")
+    return checksum or sequence_fingerprint(root, sequence)
 
 
-def _prepare_dataset(dataset: str, root: str | None, sequences: list[str], progress: bool) -> list[str]:
-    from viobench.data import cache, embedded
-    from viobench.data.errors import DataError
+def resolve_sequences(dataset: str, root: str | None, sequences: list[str]) -> list[str]:
+    """The grid's sequence names, checked against the dataset (nothing is rendered)."""
+    from viobench.data import embedded
     from viobench.data.odometry import list_sequences
 
     if dataset == "embedded":
-        names = embedded.resolve_names(",".join(sequences)) if sequences else list(embedded.SPLITS["test"])
-        r = Path(root).expanduser() if root else cache.default_root()
-        for n in names:
-            if not cache.is_prepared(r, n):
-                res = cache.prepare_sequence(n, r, progress=progress)
-                if res.status == "skipped":
-                    raise DataError(r, res.message)
-        return names
+        return embedded.resolve_names(",".join(sequences)) if sequences else list(embedded.SPLITS["test"])
     if dataset == "kitti":
         if not root:
             raise ValueError("--dataset kitti needs --root (a KITTI odometry root)")
@@ -197,6 +178,21 @@ def _prepare_dataset(dataset: str, root: str | None, sequences: list[str], progr
             raise ValueError(f"{root}: no sequence {', '.join(missing)}; found {', '.join(have) or 'none'}")
         return names
     raise ValueError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
+
+
+def prepare_sequences(dataset: str, root: str | None, names: list[str], progress: bool) -> None:
+    """Render the embedded sequences that are not in the cache yet (a KITTI root needs nothing)."""
+    from viobench.data import cache
+    from viobench.data.errors import DataError
+
+    if dataset != "embedded":
+        return
+    r = Path(root).expanduser() if root else cache.default_root()
+    for n in names:
+        if not cache.is_prepared(r, n):
+            res = cache.prepare_sequence(n, r, progress=progress)
+            if res.status == "skipped":
+                raise DataError(r, res.message)
 
 
 def _severities(spec: str, sevs: list[int | None], params: dict | None) -> list[int | None]:
@@ -220,13 +216,15 @@ def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), se
                root: str | Path | None = None, raw_root: str | Path | None = None,
                model_config: dict[str, Any] | None = None, corruption_params: dict | None = None,
                frames: tuple[int, int | None] | str | None = None, image_size: tuple[int, int] | None = None,
-               imu_window: int = 11, alignment: str = "se3", progress: bool = True) -> list[Cell]:
+               imu_window: int = 11, alignment: str = "se3", progress: bool = True,
+               announce: Callable[[int, list[str]], None] | None = None) -> list[Cell]:
     """The grid model x corruption x severity x sequence x seed, validated, with dataset checksums.
 
     Defaults: the paper's test split (04, 07, 10) of the embedded dataset (rendered now if needed), seed 0,
     the paper's severity. 'none' runs once whatever the severities, and a severity giving the same
     configuration as the paper's setting is recorded as the paper's (None). A model that `requires` stereo gets
-    stereo observations.
+    stereo observations. `announce(n_cells, sequences)` is called with the grid's size before any data is
+    prepared (rendering the embedded dataset can take minutes).
     """
     from viobench.alignment import ALIGNMENTS
     from viobench.registry import get_model_entry
@@ -244,7 +242,11 @@ def make_cells(models: Iterable[str], corruptions: Iterable[str] = ("none",), se
     if isinstance(frames, str):
         frames = parse_frames(frames)
     root_s = None if root is None else str(Path(root).expanduser().resolve())
-    names = _prepare_dataset(dataset, root_s, list(sequences), progress)
+    names = resolve_sequences(dataset, root_s, list(sequences))
+    if announce is not None:
+        n = sum(len(_severities(c, sevs, corruption_params)) for c in corrs) * len(entries) * len(names) * len(seed_list)
+        announce(n, names)
+    prepare_sequences(dataset, root_s, names, progress)
     sums = {n: dataset_checksum(dataset, root_s, n) for n in names}
     cells: list[Cell] = []
     for e in entries:

@@ -32,14 +32,23 @@ def _fmt(v: float, digits: int = 1) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
+def _data_names(args: argparse.Namespace, everything: tuple[str, ...]) -> tuple[Path, list[str]]:
+    """The root and the sequence names of `data info` / `data verify`: the embedded ones, else the root's own."""
+    from viobench.data import cache, embedded
+    from viobench.data.odometry import resolve_sequences
+
+    if args.root is None:
+        names = embedded.resolve_names(args.sequences) if args.sequences else list(everything)
+        return cache.default_root(), names
+    return Path(args.root), resolve_sequences(args.root, args.sequences)
+
+
 def _data_info(args: argparse.Namespace) -> int:
     from viobench.data import cache, embedded
-    from viobench.data.odometry import list_sequences, load_sequence
+    from viobench.data.odometry import load_sequence
 
     embedded_root = args.root is None
-    root = cache.default_root() if embedded_root else Path(args.root)
-    names = embedded.resolve_names(args.sequences) if args.sequences else (
-        list(embedded.SEQUENCES) if embedded_root else list_sequences(root))
+    root, names = _data_names(args, embedded.SEQUENCES)
     print(f"root: {root}")
     header = (f"{'seq':<4} {'frames':>6} {'duration_s':>10} {'path_m':>8} {'imu_hz':>6} {'measured':>8} "
               f"{'images':>11}  source")
@@ -67,16 +76,12 @@ def _data_info(args: argparse.Namespace) -> int:
 
 def _data_verify(args: argparse.Namespace) -> int:
     from viobench.data import cache, embedded
-    from viobench.data.odometry import list_sequences, load_sequence
+    from viobench.data.odometry import load_sequence
 
     embedded_root = args.root is None
-    root = cache.default_root() if embedded_root else Path(args.root)
-    if args.sequences:
-        names = embedded.resolve_names(args.sequences)
-    elif embedded_root:
-        names = [n for n in embedded.SEQUENCES if cache.manifest_path(root, n).exists()]
-    else:
-        names = list_sequences(root)
+    prepared = tuple(n for n in embedded.SEQUENCES
+                     if embedded_root and cache.manifest_path(cache.default_root(), n).exists())
+    root, names = _data_names(args, prepared)
     if not names:
         print(f"{root}: nothing to verify (no prepared sequence)")
         return 1
@@ -131,7 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = dsub.add_parser(cmd, help=hlp)
         p.add_argument("--root", help=root_help)
         p.add_argument("--raw-root", help="a KITTI raw root for IMU (<raw>/2011_09_30/..._extract/oxts/)")
-        p.add_argument("--sequences", help="comma-separated names (default: all found)")
+        p.add_argument("--sequences", help="comma-separated names: the embedded dataset's 00..10, or with --root "
+                       f"the root's own, e.g. 11 (default: every {'prepared ' if cmd == 'verify' else ''}sequence)")
         if cmd == "verify":
             p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=func)

@@ -1,17 +1,21 @@
 """`viobench report`: the tables and figures of a results store.
 
-    viobench report [--out DIR] [--format md,csv,tex] [--model M] [--metric ate_trans_m,rpe_trans_m] [--no-plots]
+    viobench report [--results DIR] [--format md,csv,tex] [--model M] [--metric ate_trans_m,rpe_trans_m] [--no-plots]
 
-Prints every table as Markdown and writes `<out>/report/tables/*.md|csv|tex`, `<out>/report/plots/*.png|svg`
-and `<out>/report/README.md` (the folder is swapped in whole, so it is never half written).
+Prints every table as Markdown and writes `<results>/report/tables/*.md|csv|tex`, `<results>/report/plots/*.png|svg`
+and `<results>/report/README.md` (the folder is swapped in whole, so it is never half written). Records that
+cannot be read are named, one warning each, on stderr. `--out` is a deprecated spelling of `--results`.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+import warnings
 
-DEFAULT_OUT = "results"
+from viobench.cli_common import add_results_option
+
 PLOT_METRICS = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct", "r_rel_deg_per_100m")
 
 
@@ -25,21 +29,30 @@ def _list(text: str, choices: tuple[str, ...], what: str) -> list[str]:
 
 def _report(args: argparse.Namespace) -> int:
     from viobench.report import FORMATS, write_report
+    from viobench.store import UNREADABLE
 
     formats = _list(args.format, FORMATS, "format")
     metrics = _list(args.metric, PLOT_METRICS, "metric")
-    rep = write_report(args.out, formats=formats, model=args.model, metrics=metrics, plots=not args.no_plots)
+    with warnings.catch_warnings():  # the store's own warnings: said once each below, without a traceback line
+        warnings.filterwarnings("ignore", message=re.escape(UNREADABLE))
+        rep = write_report(args.results, formats=formats, model=args.model, metrics=metrics,
+                           plots=not args.no_plots)
     sys.stdout.write(rep.markdown())
     n_plots = sum(p.suffix == ".png" for p in rep.files)
     print(f"\nwrote {len(rep.tables)} table(s) x {len(formats)} format(s) and {n_plots} plot(s) "
           f"(PNG + SVG) to {rep.files[-1].parent}")
+    for problem in rep.problems:
+        print(f"viobench: warning: {problem}", file=sys.stderr)
+    if rep.problems:
+        print(f"viobench: warning: {len(rep.problems)} record file(s) could not be read and are not in the "
+              "report; `viobench run` of the same grid recomputes their cells", file=sys.stderr)
     return 0
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add `report` to the `viobench` command's subparsers."""
     p = subparsers.add_parser("report", help="tables (md, csv, tex) and figures of stored results")
-    p.add_argument("--out", default=DEFAULT_OUT, help=f"the output folder of `viobench run` (default: {DEFAULT_OUT})")
+    add_results_option(p, old=("--out",))
     p.add_argument("--format", default="md,csv,tex", help="comma-separated table formats (default: md,csv,tex)")
     p.add_argument("--model", default=None, help="the model of the degradation table (default: one table per model)")
     p.add_argument("--metric", default="ate_trans_m,ate_rot_deg,rpe_trans_m,rpe_rot_deg",

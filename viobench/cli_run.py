@@ -1,11 +1,16 @@
 """`viobench run ...` (the benchmark grid) and `viobench list models|corruptions|sequences`.
 
     viobench run --model M[,M2] [--corruption C[,C2...]] [--severity S[,S2]] [--sequences 04,07,10]
-                 [--seeds 0,1,2] [--dataset embedded|kitti] [--root R] [--raw-root RAW] [--out DIR]
+                 [--seeds 0,1,2] [--dataset embedded|kitti] [--root R] [--raw-root RAW] [--results DIR]
                  [--jobs N] [--frames START:STOP] [--config KEY=VALUE ...] [--alignment se3]
                  [--trajectory-plot] [--retry-failed] [--quiet] [--batch N]
-                 [--executor local|ray] [--ray-address auto|ray://host:port]
+                 [--time-limit S] [--step-time-limit S] [--memory-limit MB] [--isolation process|none]
+                 [--no-wait] [--executor local|ray] [--ray-address auto|ray://host:port]
     viobench list models | corruptions | sequences [--root R]
+
+Exit status: 0 when every cell is ok or already stored, 1 when a cell failed (a summary line says how
+many), 2 for a usage error, found before any cell runs (an unknown model, corruption or `--config` key, a
+`--frames` range that does not fit a sequence, a model that needs stereo or IMU the data lacks).
 
 `--corruption` takes comma-separated corruption strings, each one cell: `none`, a built-in (`blur`), a
 composition (`occlusion+imu_noise`, `blur@5`) or `all` (every built-in at once). `every` stands for the 7
@@ -46,7 +51,7 @@ def _fmt(v, digits: int = 3) -> str:
 
 
 def _executor(args: argparse.Namespace):
-    from viobench.runner import LocalExecutor
+    from viobench.grid import LocalExecutor
 
     if args.executor == "local":
         if args.ray_address:
@@ -58,8 +63,48 @@ def _executor(args: argparse.Namespace):
                        num_cpus=None if args.ray_address or not args.jobs or args.jobs <= 1 else args.jobs)
 
 
+RUN_DESCRIPTION = """Run models over the grid model x corruption x severity x sequence x seed. Each cell's model
+runs in a worker process of its own under the cell's limits; each cell writes one JSON record, its
+trajectory (KITTI and TUM) and an index row under --results; a rerun skips stored cells.
+
+`--corruption` takes comma-separated corruption strings, each one cell: `none`, a built-in (`blur`), a
+composition (`occlusion+imu_noise`, `blur@5`) or `all` (every built-in at once). `every` stands for the 7
+conditions none, frame_omission, occlusion, blur, imu_noise, imu_dropout and all.
+
+Exit status: 0 when every cell is ok or already stored, 1 when a cell failed, 2 for a usage error (found
+before any cell runs: unknown names, a --config key no model takes, --frames that do not fit a sequence, a
+model needing stereo or IMU that the data lacks)."""
+
+T_REL_NOTE = ("t_rel and r_rel are '-' when the run is shorter than KITTI's shortest evaluation segment "
+              "(100 m of path): the devkit scores none")
+
+
+def _limits(args: argparse.Namespace):
+    from viobench.worker import Limits
+
+    def seconds(v, flag):
+        if v is None or v <= 0:
+            if v is not None and v < 0:
+                raise ValueError(f"{flag} must be >= 0 (0: no limit), got {v}")
+            return None
+        return float(v)
+
+    mem = args.memory_limit
+    if mem is not None and mem < 0:
+        raise ValueError(f"--memory-limit must be >= 0 (0: no limit), got {mem}")
+    if mem is None:
+        from viobench.memory import physical_memory_mb
+
+        phys = physical_memory_mb()
+        jobs = args.jobs if args.jobs and args.jobs > 0 else 1
+        mem = None if phys is None else 0.8 * phys / jobs
+    return Limits(time_s=seconds(args.time_limit, "--time-limit"),
+                  step_time_s=seconds(args.step_time_limit, "--step-time-limit"), memory_mb=mem)
+
+
 def _run(args: argparse.Namespace) -> int:
-    from viobench.runner import make_cells, run_grid
+    from viobench.grid import make_cells, run_grid
+    from viobench.preflight import check_grid
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
@@ -76,9 +121,14 @@ def _run(args: argparse.Namespace) -> int:
 
     from viobench.baselines.learned import preflight
 
-    untrained = preflight(_csv(args.model), _config(args.config))
-    if untrained:  # before any data is prepared: every cell of these models would fail
-        for msg in untrained:
+    models, config = _csv(args.model), _config(args.config)
+    limits = _limits(args)
+    problems = preflight(models, config)  # before any data is prepared: every cell of these models would fail
+    if not problems:
+        problems = check_grid(models, config, args.frames, args.dataset, args.root, args.raw_root,
+                              _csv(args.sequences))
+    if problems:
+        for msg in problems:
             print(f"viobench: error: {msg}", file=sys.stderr)
         return 2
     seeds = []
@@ -87,14 +137,18 @@ def _run(args: argparse.Namespace) -> int:
             seeds.append(int(s))
         except ValueError:
             raise ValueError(f"--seeds takes comma-separated integers, got {args.seeds!r}") from None
-    cells = make_cells(_csv(args.model), _csv(args.corruption) or ["none"], _csv(args.severity) or [None],
+    out = Path(args.results)
+
+    def announce(n: int, names: list[str]) -> None:
+        print(f"viobench run: {n} cell(s) on sequence(s) {', '.join(names)} -> {out}", file=sys.stderr)
+
+    cells = make_cells(models, _csv(args.corruption) or ["none"], _csv(args.severity) or [None],
                        _csv(args.sequences), seeds, dataset=args.dataset, root=args.root, raw_root=args.raw_root,
-                       model_config=_config(args.config), frames=args.frames, alignment=args.alignment,
-                       progress=not args.quiet)
-    out = Path(args.out)
-    print(f"viobench run: {len(cells)} cell(s) -> {out}", file=sys.stderr)
+                       model_config=config, frames=args.frames, alignment=args.alignment,
+                       progress=not args.quiet, announce=announce)
     summary = run_grid(cells, out, executor, progress=not args.quiet, plot=args.trajectory_plot,
-                       retry_failed=args.retry_failed, batch=args.batch)
+                       retry_failed=args.retry_failed, batch=args.batch, limits=limits, isolation=args.isolation,
+                       wait=not args.no_wait)
     for p in summary.problems:
         print(f"warning: {p}", file=sys.stderr)
     if summary.skipped:
@@ -113,9 +167,15 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"    failed: {r.reason}")
             if r.files.get("plot"):
                 print(f"    plot: {out / r.files['plot']}")
+        if any(r.ok and r.metrics and r.metrics.get("t_rel_pct") is None for r in summary.records):
+            print(f"note: {T_REL_NOTE}")
     failed = len(summary.failed)
     print(f"ran {len(summary.records)}, skipped {len(summary.skipped)}, failed {failed}; "
           f"store: {out / 'results.sqlite'}")
+    if failed:
+        print(f"viobench run: {failed} of {len(summary.records)} cell(s) failed (reasons above; "
+              "rerun with --retry-failed after a fix)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -161,9 +221,10 @@ def _list(args: argparse.Namespace) -> int:
 
 def add_parser(subparsers) -> None:
     """Add `run` and `list` to the `viobench` command's subparsers."""
+    from viobench.cli_common import add_results_option
+
     p = subparsers.add_parser("run", help="run a model over the corruption x sequence x seed grid",
-                              description=__doc__.split("\n\n")[1] if __doc__ else None,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=RUN_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="registered model name(s), comma-separated (viobench list models)")
     p.add_argument("--corruption", default="none",
                    help="comma-separated corruption strings, one cell each: none, blur, occlusion+imu_noise, "
@@ -176,7 +237,8 @@ def add_parser(subparsers) -> None:
                    help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
     p.add_argument("--root", default=None, help="data root (kitti: required; embedded: the cache root)")
     p.add_argument("--raw-root", default=None, help="a KITTI raw root for IMU")
-    p.add_argument("--out", default="results", help="output folder (default: ./results)")
+    add_results_option(p, old=("--out",), help="the results folder: records, trajectories, results.sqlite "
+                                                "(default: ./results)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 0 = one per CPU)")
     p.add_argument("--frames", default=None,
                    help="START:STOP, a frame slice of every sequence (e.g. 0:100); part of the cell's identity")
@@ -197,10 +259,23 @@ def add_parser(subparsers) -> None:
     p.add_argument("--batch", type=int, default=1, metavar="N",
                    help="step up to N cells of a batch-capable model together (sequences, seeds, corruptions "
                         "in one model call; default 1); records equal batch 1")
+    p.add_argument("--time-limit", type=float, default=3600.0, metavar="S",
+                   help="wall-time limit of one cell's model process, from its start (x N for a batch of N "
+                        "cells; 0: none; default 3600 s)")
+    p.add_argument("--step-time-limit", type=float, default=600.0, metavar="S",
+                   help="limit of one call into the model: building it, a reset, a step (0: none; default 600 s)")
+    p.add_argument("--memory-limit", type=float, default=None, metavar="MB",
+                   help="resident memory limit of one cell's model process, checked twice a second where /proc "
+                        "exists (0: none; default 80%% of physical memory divided by --jobs)")
+    p.add_argument("--isolation", choices=["process", "none"], default="process",
+                   help="process: each cell's model in a worker process of its own (default); none: in the "
+                        "runner's process, without limits (debugging only)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="exit at once if another viobench run holds the results folder (default: wait for it)")
     p.set_defaults(func=_run)
 
     ls = subparsers.add_parser("list", help="list registered models, corruptions or sequences")
-    ls.add_argument("what", choices=["models", "corruptions", "sequences"])
+    ls.add_argument("what", choices=["models", "corruptions", "sequences"], help="what to list")
     ls.add_argument("--root", default=None, help="sequences: list a KITTI root instead of the embedded dataset")
     ls.set_defaults(func=_list)
 

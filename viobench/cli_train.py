@@ -4,8 +4,9 @@ on the test split, write the ablation table). See docs/TRAINING.md.
     viobench train --model M [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
                    [--threads N] [--no-install] [--quiet]
-    viobench ablation [--recipe cpu|paper] [--epochs N] [--out DIR] [--train-out DIR] [--frames START:STOP]
-                      [--sequences 04,07,10] [--device ...] [--jobs N] [--quiet]
+    viobench ablation [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
+                      [--device auto|cpu|cuda] [--threads N] [--out DIR] [--train-out DIR]
+                      [--sequences 04,07,10] [--frames START:STOP] [--jobs N] [--quiet]
 
 torch is imported only when a command runs (building the parser stays light).
 """
@@ -41,7 +42,7 @@ def _train(args: argparse.Namespace) -> int:
 def _ablation(args: argparse.Namespace) -> int:
     from viobench.baselines import training as T
     from viobench.report import write_report
-    from viobench.runner import LocalExecutor, make_cells, run_grid
+    from viobench.grid import LocalExecutor, make_cells, run_grid
 
     trained = []
     for m in T.ABLATION_MODELS:
@@ -69,39 +70,42 @@ def _ablation(args: argparse.Namespace) -> int:
     return 1 if summary.failed else 0
 
 
+def _add_shared(p: argparse.ArgumentParser, training: str) -> None:
+    """The options `train` and `ablation` share; `training` says what they train (help text)."""
+    p.add_argument("--recipe", choices=_recipe_choices(), default="cpu",
+                   help=f"recipe for {training}: cpu (reduced resolution and frame subsample, < 1 h on a 2-core "
+                        "CPU; default) or paper (GPU scale)")
+    p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
+    p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
+                   help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
+    p.add_argument("--root", default=None, help="KITTI odometry root (with --dataset kitti)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help=f"torch device for {training}: auto (cuda when torch sees one, else cpu; default), cpu "
+                        "or cuda")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 leaves torch's default)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a learned model (proposed, its ablation variants, peers)")
     p.add_argument("--model", required=True,
                    help="proposed, proposed-standard-fusion, proposed-adaptive-fusion, proposed-uncertainty-loss, "
                         "proposed-vision-only, deepvo, selectfusion-soft or selectfusion-hard")
-    p.add_argument("--recipe", choices=_recipe_choices(), default="cpu",
-                   help="cpu: reduced resolution and frame subsample, < 1 h on a 2-core CPU; paper: GPU scale")
-    p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
-    p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded")
-    p.add_argument("--root", default=None, help="KITTI odometry root (with --dataset kitti)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    _add_shared(p, "training the model")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--out", default=None, help="run folder (default: ~/.cache/viobench/runs/<model>)")
     p.add_argument("--train-corruption", default=None,
                    help="comma-separated corruption strings, one drawn per training sample "
                         "(e.g. none,imu_noise,blur; default: the recipe's)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 leaves torch's default)")
     p.add_argument("--no-install", action="store_true",
                    help="do not copy the final weights into the weights directory")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
 
     a = subparsers.add_parser("ablation", help="train the missing ablation variants and write the ablation table")
-    a.add_argument("--recipe", choices=_recipe_choices(), default="cpu")
-    a.add_argument("--epochs", type=int, default=None)
+    _add_shared(a, "training the variants without weights")
     a.add_argument("--out", default="results-ablation", help="results store + report (default ./results-ablation)")
     a.add_argument("--train-out", default=None, help="parent of the training run folders (default: the cache)")
     a.add_argument("--sequences", default=None, help="test sequences (default 04,07,10)")
     a.add_argument("--frames", default=None, help="START:STOP frame range of every cell (quick runs)")
-    a.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded")
-    a.add_argument("--root", default=None)
-    a.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    a.add_argument("--threads", type=int, default=1)
     a.add_argument("--jobs", type=int, default=1, help="worker processes for the runs")
-    a.add_argument("--quiet", action="store_true")
     a.set_defaults(func=_ablation)

@@ -247,7 +247,8 @@ class ReplayEnv(gym.Env):
         self._n_actions = i + 1
         reward = 0.0
         if i > 0 and self._gt_rel is not None:
-            reward = -float(np.linalg.norm(pose[:3] - self._gt_rel[k, :3]))
+            with np.errstate(over="ignore", invalid="ignore"):  # a model's absurd estimate is its score's concern
+                reward = -float(np.linalg.norm(pose[:3] - self._gt_rel[k, :3]))
         terminated = k == self.stop - 1
         if terminated:
             self._done = True

@@ -1,12 +1,19 @@
-"""Executors and the grid driver: executors run cells and yield records as they complete; `run_grid` (the
-driver) is the only writer of the store. Workers never write files: a record carries its trajectory files as
-`artifacts` (bytes), which the driver writes before the record (so a distributed backend only has to ship
-records back).
+"""Executors and the grid driver: executors run tasks (`viobench.tasks`) and yield records as they complete;
+`run_grid` (the driver) is the only writer of the store. Workers never write files: a record carries its
+trajectory files as `artifacts` (bytes), which the driver writes before the record (so a distributed backend
+only has to ship records back).
+
+    cells = make_cells(models=["stereo-vo"], corruptions=["none", "all"], sequences=["04", "07", "10"])
+    summary = run_grid(cells, "results/", LocalExecutor(jobs=4))
+
+Whatever the executor, each cell's model runs in a worker process of its own (`viobench.worker`) under the
+cell's `Limits`; the executor's processes hold the environments and the ground truth.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -14,55 +21,21 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Protocol, runtime_checkable
 from typing import Sequence as Seq
 
-from viobench.cells import Cell
+from viobench.cell_record import error_text
+from viobench.cells import Cell, make_cells  # noqa: F401  (make_cells: the grid's public API)
 from viobench.results import ResultRecord
-from viobench.runner import _error_text, failed_record, run_cell, write_artifacts
+from viobench.runner import write_artifacts
+from viobench.tasks import CellTask, make_tasks, run_task, task_failed_records
+from viobench.worker import Limits
 
 
-# ===================================================================== executors
-@dataclass(frozen=True)
-class CellTask:
-    """What an executor runs: a cell, and whether to draw its trajectory plot.
-
-    The other kind of task is `viobench.batching.BatchTask` (several cells stepped together through one
-    batch-capable model); both have `cells` and `key`, and `run_task(task)` runs either."""
-
-    cell: Cell
-    plot: bool = False
-
-    @property
-    def cells(self) -> tuple[Cell, ...]:
-        return (self.cell,)
-
-    @property
-    def key(self) -> str:
-        return self.cell.hash
-
-
-def execute_task(task: CellTask) -> ResultRecord:
-    """Run one task in a worker: the record, with its files as artifacts (the worker writes nothing)."""
-    return run_cell(task.cell, None, plot=task.plot)
-
-
-def run_task(task) -> list[ResultRecord]:
-    """Run a `CellTask` or a `BatchTask` in a worker: its records (one per cell), with artifacts."""
-    if isinstance(task, CellTask):
-        return [execute_task(task)]
-    return list(task.execute())
-
-
-def task_failed_records(task, reason: str, error_type: str | None = None) -> list[ResultRecord]:
-    """Failed records for every cell of a task that produced none (its worker died)."""
-    return [failed_record(c, reason, error_type) for c in task.cells]
-
-
-def _worker_init() -> None:
+def worker_init() -> None:
     """One thread per worker process for OpenCV and BLAS: the pool already uses the cores."""
     one_thread_per_process()
 
 
 def one_thread_per_process() -> None:
-    """Pin OpenMP/BLAS (environment) and OpenCV to one thread in this process."""
+    """Pin OpenMP/BLAS (environment) and OpenCV to one thread in this process (and the workers it starts)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     try:
@@ -76,7 +49,7 @@ def one_thread_per_process() -> None:
 @runtime_checkable
 class Executor(Protocol):
     """Runs tasks and yields one record per cell as they complete (any order). A task is a `CellTask` or a
-    `viobench.batching.BatchTask` (`task.cells`, `task.key`; `run_task(task)` gives its records). It must turn
+    `viobench.tasks.BatchTask` (`task.cells`, `task.key`; `run_task(task)` gives its records). It must turn
     its own infrastructure failures (a worker that died) into failed records (`task_failed_records`) rather
     than raise, and must not write the store: the driver does. `close()` releases workers (also after
     Ctrl-C). Implementations: `LocalExecutor`, `viobench.ray_executor.RayExecutor`."""
@@ -89,10 +62,10 @@ class Executor(Protocol):
 class LocalExecutor:
     """In this process when `jobs == 1`, else a `ProcessPoolExecutor` of `jobs` workers (0: one per CPU).
 
-    A worker that dies (killed, out of memory) breaks the pool: the pool is rebuilt and the unfinished cells
-    resubmitted; a cell caught in `max_worker_deaths` breaks is run once more alone, and gets a failed record
-    if its worker dies then too (so a crashing cell cannot fail its neighbours). `jobs == 1` runs in this
-    process: a crash there ends the grid (stored records stay).
+    Models run in worker processes of their own whatever `jobs` is, so a model's crash is its cell's failed
+    record. A pool process that dies all the same (killed from outside, out of memory) breaks the pool: the
+    pool is rebuilt and the unfinished cells resubmitted; a cell caught in `max_worker_deaths` breaks is run
+    once more alone, and gets a failed record if its process dies then too.
     """
 
     def __init__(self, jobs: int = 1, max_worker_deaths: int = 2):
@@ -107,7 +80,7 @@ class LocalExecutor:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
+        return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=worker_init)
 
     def run(self, tasks: Seq[CellTask]) -> Iterator[ResultRecord]:
         tasks = list(tasks)
@@ -151,7 +124,7 @@ class LocalExecutor:
                         broken = True
                         yield t, None
                     except Exception as e:  # e.g. a record that would not unpickle
-                        yield t, task_failed_records(t, f"executor error: {_error_text(e)}", type(e).__name__)
+                        yield t, task_failed_records(t, f"executor error: {error_text(e)}", type(e).__name__)
                     else:
                         yield t, rec
         except BaseException:  # Ctrl-C, or the consumer stopped: abandon the cells in flight at once
@@ -194,53 +167,51 @@ class GridSummary:
 
 def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None = None, *, progress: bool = True,
              plot: bool = False, retry_failed: bool = False,
-             on_record: Callable[[ResultRecord], None] | None = None, batch: int = 1) -> GridSummary:
-    """Run every cell not yet stored under `out` (see module docstring); the driver alone writes the store.
+             on_record: Callable[[ResultRecord], None] | None = None, batch: int = 1,
+             limits: Limits | None = None, isolation: str = "process", wait: bool = True) -> GridSummary:
+    """Run every cell not yet stored under `out`; the driver alone writes the store.
 
     A rerun skips stored cells (failed ones too, unless `retry_failed`), so an interrupted grid resumes
     where it stopped. Ctrl-C stops the grid and leaves the store consistent (each record is stored whole or
-    not at all) and re-raises KeyboardInterrupt. `batch` > 1 steps up to that many cells of one
-    batch-capable model together (`viobench.batching`); the records are those of batch 1.
+    not at all) and re-raises KeyboardInterrupt. The results folder is locked for the run (`viobench.lock`):
+    a second run into it waits (`wait`) or stops with a clear error, then skips what the first one stored,
+    so no cell is computed twice. `batch` > 1 steps up to that many cells of one batch-capable model
+    together (`viobench.tasks`); the records are those of batch 1. `limits` bound each cell's model process
+    (`viobench.worker.Limits`); `isolation="none"` runs models in this process (debugging only).
     """
     from tqdm import tqdm
 
+    from viobench.lock import ResultsLock
     from viobench.store import ResultStore
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     unique = list(dict.fromkeys(cells))
-    store = ResultStore(out)
     executor = executor if executor is not None else LocalExecutor(1)
     records: list[ResultRecord] = []
     try:
-        stored = store.hashes(ok_only=retry_failed)
-        todo = [c for c in unique if c.hash not in stored]
-        skipped = [c for c in unique if c.hash in stored]
-        tqdm.monitor_interval = 0  # no monitor thread: workers are forked
-        bar = tqdm(total=len(todo), desc="viobench run", unit="cell", disable=not progress or not todo,
-                   dynamic_ncols=True)
-        n_failed = 0
-        try:
-            if batch > 1:
-                from viobench.batching import make_tasks
-
-                tasks = make_tasks(todo, batch, plot=plot)
-            else:
-                tasks = [CellTask(c, plot) for c in todo]
-            for rec in executor.run(tasks):
-                write_artifacts(out, rec)
-                store.add(rec)
-                records.append(rec)
-                n_failed += not rec.ok
-                bar.set_postfix_str(f"{rec.cell_id[:40]} {rec.status['state']}" +
-                                    (f", {n_failed} failed" if n_failed else ""), refresh=False)
-                bar.update(1)
-                if on_record is not None:
-                    on_record(rec)
-        finally:
-            bar.close()
-        return GridSummary(out, records, skipped, list(store.problems))
+        with ResultsLock(out, wait=wait), ResultStore(out) as store:
+            stored = store.hashes(ok_only=retry_failed)
+            todo = [c for c in unique if c.hash not in stored]
+            skipped = [c for c in unique if c.hash in stored]
+            tqdm.monitor_interval = 0  # no monitor thread: workers are forked
+            bar = tqdm(total=len(todo), desc="viobench run", unit="cell", disable=not progress or not todo,
+                       dynamic_ncols=True, file=sys.stderr)
+            n_failed = 0
+            try:
+                tasks = make_tasks(todo, batch, plot=plot, limits=limits, isolation=isolation)
+                for rec in executor.run(tasks):
+                    write_artifacts(out, rec)
+                    store.add(rec)
+                    records.append(rec)
+                    n_failed += not rec.ok
+                    bar.set_postfix_str(f"{rec.cell_id[:40]} {rec.status['state']}" +
+                                        (f", {n_failed} failed" if n_failed else ""), refresh=False)
+                    bar.update(1)
+                    if on_record is not None:
+                        on_record(rec)
+            finally:
+                bar.close()
+            return GridSummary(out, records, skipped, list(store.problems))
     finally:
         executor.close()
-        store.close()
-

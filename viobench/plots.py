@@ -28,6 +28,7 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from viobench.labels import paper_level, slug
 from viobench.tables import CLEAN, HEADLINE, METRIC_LABELS, PAPER_NAMES, aggregate, order_conditions, records_frame
 
 GT_STYLE = {"color": "black", "lw": 2.6, "label": "ground truth", "zorder": 1, "alpha": 0.8}
@@ -110,16 +111,6 @@ def fig4(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE, tit
 
 
 # ------------------------------------------------------------------ severity
-def paper_level(corruption: str) -> int | None:
-    """The severity level that is the paper's setting of a registered corruption (None if unknown)."""
-    try:
-        from viobench.corruptions import get_corruption
-
-        return int(get_corruption(corruption).paper_level)
-    except (KeyError, ValueError, TypeError, ImportError):
-        return None
-
-
 def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE,
                     title: str | None = None) -> Figure | None:
     """Metric (mean over the sequences where every level ran) vs severity, per corruption; None if no levels.
@@ -304,8 +295,6 @@ def load_estimates(df: pd.DataFrame, out: str | Path, model: str, sequence: str,
 def report_plots(records: list[Any], out: str | Path, plot_dir: str | Path, metrics: Iterable[str] = HEADLINE,
                  model: str | None = None, messages: list[str] | None = None) -> list[Path]:
     """Every figure of a report, per dataset source and alignment and per model (`model`: only that one)."""
-    from viobench.report import _slug
-
     messages = messages if messages is not None else []
     metrics = list(metrics)
     plot_dir = Path(plot_dir)
@@ -320,10 +309,10 @@ def report_plots(records: list[Any], out: str | Path, plot_dir: str | Path, metr
                 continue
             if len(set(gm["condition"])) > 1:
                 fig = fig4(cells, m, metrics, f"{m}: errors per degradation and sequence ({where})")
-                written += save_figure(fig, plot_dir / _slug("fig4", m, ds, al))
+                written += save_figure(fig, plot_dir / slug("fig4", m, ds, al))
             fig = severity_curves(cells, m, metrics, f"{m}: error vs severity ({where})")
             if fig is not None:
-                written += save_figure(fig, plot_dir / _slug("severity", m, ds, al))
+                written += save_figure(fig, plot_dir / slug("severity", m, ds, al))
             for s in sorted(set(gm["sequence"])):
                 try:
                     gt, est, notes = load_estimates(g, out, m, s)
@@ -332,7 +321,7 @@ def report_plots(records: list[Any], out: str | Path, plot_dir: str | Path, metr
                     continue
                 t = f"{m}, sequence {s}, lowest seed of each condition ({where})"
                 written += save_figure(trajectory_overlay(gt, est, "Trajectories: " + t, notes),
-                                       plot_dir / _slug("trajectories", m, s, ds, al))
+                                       plot_dir / slug("trajectories", m, s, ds, al))
                 written += save_figure(error_over_distance(gt, est, "ATE over distance: " + t, notes),
-                                       plot_dir / _slug("error_distance", m, s, ds, al))
+                                       plot_dir / slug("error_distance", m, s, ds, al))
     return written

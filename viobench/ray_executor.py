@@ -8,7 +8,7 @@
 Ray is an optional extra (`pip install 'viobench[ray]'`); this is the only module that imports it, and only
 when an executor is used (`RayExecutor(...)` itself does not start Ray: the first `run` does).
 
-Each task (a `CellTask`, or a `viobench.batching.BatchTask`) becomes one Ray task with the model's resource
+Each task (a `CellTask`, or a `viobench.tasks.BatchTask`) becomes one Ray task with the model's resource
 needs (`register_model(..., resources={"num_cpus": 1, "num_gpus": 0.25})`; one CPU by default). On a
 cluster without GPUs a GPU request is dropped (with a warning) rather than left pending forever. At most
 `max_in_flight` tasks are submitted at a time (default: twice the cluster's CPUs), and completed records
@@ -35,7 +35,7 @@ keeps every record already written whole, so rerunning the command submits only 
 Versions: a worker whose viobench version differs from the driver's fails its cells (`VersionMismatch`);
 `versions.git_commit` is the driver's (the code that defined the grid; worker nodes often have no git
 checkout), `python` and `numpy` the worker's own. Records name the executor in `timing["executor"]`
-("ray"); `timing` and `created` are not compared between executors (`viobench.runner.comparable_record`).
+("ray"); `timing` and `created` are not compared between executors (`viobench.cell_record.comparable_record`).
 """
 
 from __future__ import annotations
@@ -63,15 +63,6 @@ def _import_ray():
     return ray
 
 
-def _install_entries(entries: dict) -> None:
-    """Make the worker's registry hold the driver's entries (the driver's view is the cells' truth)."""
-    from viobench import registry
-
-    registry._ensure_loaded()
-    for e in entries.values():
-        registry._REGISTRY[e.name] = e
-
-
 def _ensure_data(cell) -> str | None:
     """Prepare an embedded sequence on this node if needed; a failure reason, or None when ready."""
     if cell.dataset != "embedded":
@@ -97,17 +88,20 @@ def ray_run_task(task, shipped: dict) -> list[ResultRecord]:
     """The body of one Ray task: install the driver's model entries and code version, prepare data, run the
     task (no store writes)."""
     import viobench
-    from viobench import runner
-    from viobench.runner import _worker_init, run_task, task_failed_records
+    from viobench.grid import worker_init
+    from viobench.provenance import set_git_commit
+    from viobench.tasks import run_task, task_failed_records
 
-    _worker_init()
+    worker_init()
     drv = shipped["versions"]
     if drv.get("viobench") != viobench.__version__:
         return task_failed_records(task, f"this Ray worker has viobench {viobench.__version__}, the driver "
                                          f"{drv.get('viobench')}: install the same version on every node",
                                    "VersionMismatch")
-    runner._GIT = drv.get("git_commit") or runner._GIT  # the records name the driver's code
-    _install_entries(shipped["entries"])
+    set_git_commit(drv.get("git_commit"))  # the records name the driver's code
+    from viobench.registry import install_entries
+
+    install_entries(shipped["entries"].values())  # the driver's view is the cells' truth
     for cell in task.cells:
         reason = _ensure_data(cell)
         if reason is not None:
@@ -187,7 +181,8 @@ class RayExecutor:
     # ------------------------------------------------------------ Executor
     def run(self, tasks: Seq) -> Iterator[ResultRecord]:
         from viobench.registry import get_model_entry
-        from viobench.runner import _error_text, task_failed_records
+        from viobench.cell_record import error_text
+        from viobench.tasks import task_failed_records
 
         tasks = list(tasks)
         if not tasks:
@@ -200,7 +195,7 @@ class RayExecutor:
             for c in t.cells:
                 if c.model not in entries:
                     entries[c.model] = get_model_entry(c.model)
-        from viobench.runner import versions
+        from viobench.provenance import versions
 
         entries_ref = ray.put({"entries": entries, "versions": versions()})
         options: dict[str, dict] = {}
@@ -236,9 +231,9 @@ class RayExecutor:
                         continue
                     except rex.RayTaskError as e:
                         cause = getattr(e, "cause", None) or e
-                        recs = task_failed_records(t, f"executor error: {_error_text(cause)}", "ExecutorError")
+                        recs = task_failed_records(t, f"executor error: {error_text(cause)}", "ExecutorError")
                     except rex.RayError as e:
-                        recs = task_failed_records(t, f"executor error: {_error_text(e)}", type(e).__name__)
+                        recs = task_failed_records(t, f"executor error: {error_text(e)}", type(e).__name__)
                     yield from recs
         except BaseException:  # Ctrl-C, or the consumer stopped: cancel what is in flight, at once
             self._cancel()

@@ -31,6 +31,7 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
+from viobench.labels import paper_level, slug
 from viobench.tables import (CLEAN, HEADLINE, MEAN, METRIC_LABELS, Cell, Table, aggregate, fmt_mean_std, fmt_rel,
                              order_conditions, records_frame, seed_means_over_sequences, to_csv, to_markdown,
                              to_tex)
@@ -39,11 +40,6 @@ ABLATION = ("proposed-standard-fusion", "proposed-adaptive-fusion", "proposed-un
             "proposed-vision-only", "proposed")
 FORMATS = ("md", "csv", "tex")
 REPORT_DIR = "report"
-
-
-def _slug(*parts: str) -> str:
-    keep = "-_."
-    return "_".join("".join(ch if ch.isalnum() or ch in keep else "-" for ch in str(p)) for p in parts if p)
 
 
 def _caption(dataset: str, alignment: str, seeds: list[int], sequences: list[str]) -> list[str]:
@@ -169,8 +165,6 @@ class _Builder:
 def _level_rows(model: str, conds: list[str], levels: list[str]) -> list[tuple[str, str, str]]:
     """Rows of a severity table: the clean run, then each corruption's levels, its paper-setting run (stored
     without a level) shown at the paper's level."""
-    from viobench.plots import paper_level
-
     rows = [(CLEAN, model, CLEAN)] if CLEAN in conds else []
     by: dict[str, list[tuple[int, str, str]]] = {}
     for c in levels:
@@ -208,7 +202,7 @@ def build_tables(records: Iterable[Any], model: str | None = None,
         main = [m for m in models if m not in ABLATION or m == "proposed"]
         if any(b.cell(m, CLEAN, s) is not None for m in main for s in set(g["sequence"])):
             rows = [(m, m, CLEAN) for m in main]
-            tables.append(b.table(_slug("methods", *suffix), f"Methods on the clean run ({where})", "Model",
+            tables.append(b.table(slug("methods", *suffix), f"Methods on the clean run ({where})", "Model",
                                   rows, ds, al))
         else:
             messages.append(f"Methods table ({where}): no clean run (corruption none) stored.")
@@ -221,16 +215,16 @@ def build_tables(records: Iterable[Any], model: str | None = None,
             if paper == [CLEAN] and not levels:
                 messages.append(f"Degradation table of {m} ({where}): only the clean run is stored.")
             elif len(paper) > 1 or paper != [CLEAN]:
-                tables.append(b.table(_slug("degradation", m, *suffix), f"Degradation of {m} ({where})",
+                tables.append(b.table(slug("degradation", m, *suffix), f"Degradation of {m} ({where})",
                                       "Degradation", [(c, m, c) for c in paper], ds, al, relative=True))
             if levels:
                 rows = _level_rows(m, conds, levels)
-                tables.append(b.table(_slug("severity", m, *suffix), f"Severity levels of {m} ({where})",
+                tables.append(b.table(slug("severity", m, *suffix), f"Severity levels of {m} ({where})",
                                       "Degradation@level", rows, ds, al, relative=True))
         variants = [v for v in ABLATION if v in models]
         if any(v in models for v in ABLATION[:-1]):
             rows = [(v, v, CLEAN) for v in variants]
-            tables.append(b.table(_slug("ablation", *suffix), f"Ablation ({where})", "Variant", rows, ds, al))
+            tables.append(b.table(slug("ablation", *suffix), f"Ablation ({where})", "Variant", rows, ds, al))
     if not any(t.name.startswith("ablation") for t in tables):
         messages.append("Ablation table (paper Table 3): no ablation variant is stored yet (expected models: "
                         + ", ".join(ABLATION[:-1]) + ", and proposed); nothing to show.")
@@ -255,13 +249,13 @@ class Report:
 
 
 def load_records(out: str | Path) -> tuple[list[Any], list[str]]:
-    """Every record of the store at `out` and the store's problems (corrupt files skipped)."""
+    """Every readable record of the store at `out`, and the store's problems (one per unreadable record)."""
     from viobench.store import ResultStore
 
     out = Path(out)
     if not (out / "records").is_dir() and not (out / "results.sqlite").exists():
         raise ValueError(f"{out}: no results store here (no records/ or results.sqlite); "
-                         "pass the --out folder of `viobench run`")
+                         "pass the results folder of `viobench run` (viobench report --results DIR)")
     with ResultStore(out) as store:
         recs = store.records()
         return recs, list(store.problems)

@@ -310,7 +310,7 @@ def _prepare_locked(name: str, root: Path, info: embedded.EmbeddedInfo, jobs: in
 
 
 def verify_sequence(root: Path, name: str, progress: bool = True) -> VerifyResult:
-    """Recompute an embedded sequence's checksums and check every PNG decodes to its cached frame."""
+    """Recompute an embedded sequence's checksums, check every PNG decodes to its cached frame, then load it."""
     from tqdm import tqdm
 
     root = Path(root)
@@ -322,6 +322,9 @@ def verify_sequence(root: Path, name: str, progress: bool = True) -> VerifyResul
     if m is None:
         return VerifyResult(name, False, [f"{manifest_path(root, name)}: missing (not prepared, or interrupted: "
                                           f"rerun `viobench data prepare --sequences {name}`)"])
+    if not isinstance(m, dict) or not isinstance(m.get("files"), dict) or not isinstance(m.get("images"), dict):
+        return VerifyResult(name, False, [f"{manifest_path(root, name)}: not a viobench cache manifest "
+                                          "(expected 'files' and 'images' checksum tables)"])
     for rel, want in m["files"].items():
         p = root / rel
         if not p.exists():
@@ -344,5 +347,12 @@ def verify_sequence(root: Path, name: str, progress: bool = True) -> VerifyResul
                 res.problems.append(f"{png}: missing or unreadable")
             elif img.shape != arr.shape[1:] or not np.array_equal(img, arr[k]):
                 res.problems.append(f"{png}: differs from frame {k} of {p.name}")
+    if not res.problems:  # the reader's own checks (image size against the calibration, ...)
+        from viobench.data.odometry import load_sequence
+
+        try:
+            load_sequence(root, name)
+        except ValueError as e:
+            res.problems.append(str(e))
     res.ok = not res.problems
     return res

@@ -17,6 +17,11 @@ viobench extensions (written by its cache / embedded dataset, all optional):
 
 IMU comes from imus/XX.mat, else from KITTI raw OXTS under `raw_root` (see oxts), else there is none.
 T_cam0_imu comes from the raw calibration `<raw_root>/<date>/calib_*.txt`, else calib_imu.txt, else None.
+
+Image size against the calibration: every camera's images must have one size (W, H), the same for all
+cameras, with the principal point (cx, cy) of its P_k near the centre: |2 cx - W| <= CENTRE_TOL * W and
+|2 cy - H| <= CENTRE_TOL * H (docs/DATA.md gives the real KITTI figures). Frame 0's size is read from its
+PNG header at load time; every other frame's decoded size is checked when it is read.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import struct
 from pathlib import Path
 
 import cv2
@@ -35,12 +41,14 @@ from viobench.data.errors import DataError, Notice
 from viobench.data.imu_mat import read_imu_mat
 from viobench.data.oxts import load_raw_imu
 from viobench.data.records import CAMERAS, Calibration, Sequence, SourceInfo
-from viobench.data.text import read_key_values, read_rows
+from viobench.data.text import KeyValues, read_key_values, read_rows
 from viobench.geometry import kitti_rows_to_poses
 
 ORTHONORMAL_TOL = 1e-4  # KITTI poses are printed with 7 significant digits (errors ~2e-7)
 TR_AGREE_TOL = 1e-6
+CENTRE_TOL = 0.25  # largest |2 cx - W| / W and |2 cy - H| / H accepted; real KITTI reaches 0.078 (03, cy)
 _FRAME = re.compile(r"^(\d{6})\.png$")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def read_times(path: str | Path) -> np.ndarray:
@@ -63,7 +71,10 @@ def _as_4x4(m34: np.ndarray) -> np.ndarray:
 
 def read_calib(path: str | Path) -> Calibration:
     """P0..P3 (3x4) and the optional Tr (velodyne -> camera 0, as 4x4) from an odometry calib.txt."""
-    kv = read_key_values(path)
+    return _calibration(read_key_values(path))
+
+
+def _calibration(kv: KeyValues) -> Calibration:
     P = tuple(kv.matrix(f"P{i}", (3, 4)) for i in range(4))
     Tr = _as_4x4(kv.matrix("Tr", (3, 4))) if "Tr" in kv else None
     return Calibration(P=P, Tr=Tr)  # type: ignore[arg-type]
@@ -128,6 +139,43 @@ def read_png(path: Path, camera: int) -> np.ndarray:
     return img
 
 
+def png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR header, without decoding; None when the file is not a PNG."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise DataError(path, f"cannot read image ({e.strerror})", expected="a PNG") from None
+    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    w, h = struct.unpack(">II", head[16:24])
+    return int(w), int(h)
+
+
+def image_shape(path: Path, camera: int) -> tuple[int, ...]:
+    """The array shape `read_png` will give, from the PNG header (a full decode if it is not a PNG)."""
+    size = png_size(path)
+    if size is None:
+        return read_png(path, camera).shape
+    w, h = size
+    return (h, w) if camera in (0, 1) else (h, w, 3)
+
+
+def check_image_size(calib: Calibration, camera: int, size: tuple[int, int], image: Path, kv: KeyValues) -> None:
+    """DataError naming `image` when its (width, height) puts P<camera>'s principal point off-centre (CENTRE_TOL)."""
+    w, h = size
+    cx, cy = calib.principal_point(camera)
+    if abs(2 * cx - w) <= CENTRE_TOL * w and abs(2 * cy - h) <= CENTRE_TOL * h:
+        return
+    lo, hi = 2 / (1 + CENTRE_TOL), 2 / (1 - CENTRE_TOL)
+    key = f"P{camera}"
+    raise DataError(image, f"image is {w}x{h}, which contradicts {key} of {kv.path} (line {kv.entries[key][1]}): "
+                    f"its principal point ({cx:.1f}, {cy:.1f}) is not near the image centre",
+                    expected=f"an image of about {2 * cx:.0f}x{2 * cy:.0f}: width {np.ceil(lo * cx):.0f}.."
+                    f"{np.floor(hi * cx):.0f}, height {np.ceil(lo * cy):.0f}..{np.floor(hi * cy):.0f}, so that "
+                    f"|2 cx - W| <= {CENTRE_TOL:g} W and |2 cy - H| <= {CENTRE_TOL:g} H")
+
+
 def _open_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, mmap_mode="r", allow_pickle=False)
@@ -145,6 +193,14 @@ class ImageLoader:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_mm": {}}
 
+    def first_file(self, camera: int) -> Path:
+        """The file a camera's size was read from: its frame-0 PNG, else its .npy cache."""
+        return self.pngs[camera][0] if camera in self.pngs else self.npys[camera]
+
+    @property
+    def cameras(self) -> tuple[int, ...]:
+        return tuple(sorted(self.shape))
+
     def __call__(self, k: int, camera: int) -> np.ndarray:
         if camera in self.npys:
             if camera not in self._mm:
@@ -153,13 +209,28 @@ class ImageLoader:
         path = self.pngs[camera][k]
         img = read_png(path, camera)
         if img.shape != self.shape[camera]:
-            raise DataError(path, f"image shape {img.shape} differs from the first frame's {self.shape[camera]}")
+            h, w = self.shape[camera][:2]
+            raise DataError(path, f"image is {img.shape[1]}x{img.shape[0]}, unlike {self.pngs[camera][0].name}",
+                            expected=f"{w}x{h}, one size for every image of the sequence")
         return img
 
 
-def scan_images(seq_dir: Path, count: int, notices: list[Notice]
-                ) -> tuple[ImageLoader | None, tuple[int, int] | None, tuple[int, ...]]:
-    """Find image_K folders / image_K.npy caches; returns the loader, (width, height) and the cameras."""
+def check_image_sizes(loader: ImageLoader, calib: Calibration, kv: KeyValues) -> tuple[int, int]:
+    """Check each camera's size against its P_k and against the other cameras; the common (width, height)."""
+    sizes = {cam: (shape[1], shape[0]) for cam, shape in loader.shape.items()}
+    for cam in loader.cameras:
+        check_image_size(calib, cam, sizes[cam], loader.first_file(cam), kv)
+    c0, (w0, h0) = loader.cameras[0], sizes[loader.cameras[0]]
+    for cam in loader.cameras[1:]:
+        if sizes[cam] != (w0, h0):
+            w, h = sizes[cam]
+            raise DataError(loader.first_file(cam), f"image_{cam} is {w}x{h} but image_{c0} is {w0}x{h0} "
+                            f"({loader.first_file(c0)})", expected=f"{w0}x{h0}, one size for every camera")
+    return w0, h0
+
+
+def scan_images(seq_dir: Path, count: int, notices: list[Notice]) -> ImageLoader | None:
+    """Find image_K folders / image_K.npy caches; the loader, or None when the sequence has no images."""
     pngs: dict[int, list[Path]] = {}
     npys: dict[int, Path] = {}
     shape: dict[int, tuple[int, ...]] = {}
@@ -168,7 +239,7 @@ def scan_images(seq_dir: Path, count: int, notices: list[Notice]
         want_ndim = 2 if cam in (0, 1) else 3
         if folder.is_dir():
             pngs[cam] = list_frames(folder, count)
-            shape[cam] = read_png(pngs[cam][0], cam).shape
+            shape[cam] = image_shape(pngs[cam][0], cam)
             if npy.is_file():
                 arr = _open_npy(npy)
                 if arr.shape == (count, *shape[cam]) and arr.dtype == np.uint8:
@@ -187,13 +258,7 @@ def scan_images(seq_dir: Path, count: int, notices: list[Notice]
                                 expected=f"{count} frames")
             npys[cam] = npy
             shape[cam] = tuple(arr.shape[1:])
-    if not shape:
-        return None, None, ()
-    sizes = {cam: (s[1], s[0]) for cam, s in shape.items()}
-    size = next(iter(sizes.values()))
-    if any(s != size for s in sizes.values()):
-        raise DataError(seq_dir, f"cameras differ in image size: {sizes}", expected="one (width, height)")
-    return ImageLoader(pngs, npys, shape), size, tuple(sorted(shape))
+    return ImageLoader(pngs, npys, shape) if shape else None
 
 
 def read_manifest(path: Path) -> tuple[str, str]:
@@ -225,6 +290,25 @@ def list_sequences(root: str | Path) -> list[str]:
     return sorted(p.name for p in d.iterdir() if (p / "times.txt").is_file())
 
 
+def resolve_sequences(root: str | Path, sequences: str | None = None) -> list[str]:
+    """The root's sequences named in '11,12' (all of them when None); '4' also finds '04'.
+
+    A name the root does not have raises DataError listing the names it has.
+    """
+    have = list_sequences(root)
+    if sequences is None:
+        return have
+    names = []
+    for tok in filter(None, (t.strip() for t in sequences.split(","))):
+        if tok not in have and tok.isdigit() and f"{int(tok):02d}" in have:
+            tok = f"{int(tok):02d}"
+        if tok not in have:
+            raise DataError(Path(root) / "sequences", f"no sequence {tok!r}",
+                            expected=f"one of {', '.join(have)}" if have else "a folder with a times.txt")
+        names.append(tok)
+    return names
+
+
 def _imu_extrinsics(seq_dir: Path, name: str, raw_root: Path | None, calib: Calibration,
                     notices: list[Notice]) -> np.ndarray | None:
     drive = raw_drive(name)
@@ -250,7 +334,8 @@ def load_sequence(root: str | Path, name: str, raw_root: str | Path | None = Non
     notices: list[Notice] = []
     times = read_times(seq_dir / "times.txt")
     n = int(times.shape[0])
-    calib = read_calib(seq_dir / "calib.txt")
+    calib_kv = read_key_values(seq_dir / "calib.txt")
+    calib = _calibration(calib_kv)
 
     poses = None
     pose_file = root / "poses" / f"{name}.txt"
@@ -260,7 +345,9 @@ def load_sequence(root: str | Path, name: str, raw_root: str | Path | None = Non
             raise DataError(pose_file, f"{poses.shape[0]} poses for {n} timestamps in {seq_dir / 'times.txt'}",
                             expected=f"{n} rows")
 
-    loader, size, cameras = scan_images(seq_dir, n, notices)
+    loader = scan_images(seq_dir, n, notices)
+    size = check_image_sizes(loader, calib, calib_kv) if loader is not None else None
+    cameras = loader.cameras if loader is not None else ()
 
     imu = None
     mat = root / "imus" / f"{name}.mat"

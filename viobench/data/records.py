@@ -30,6 +30,11 @@ class Calibration:
         """The 3x3 intrinsics of one camera."""
         return self.P[camera][:, :3].copy()
 
+    def principal_point(self, camera: int) -> tuple[float, float]:
+        """(cx, cy) of one camera, in pixels."""
+        P = self.P[camera]
+        return float(P[0, 2]), float(P[1, 2])
+
     def T_cam0_cam(self, camera: int) -> np.ndarray:
         """Pose of a rectified camera in the camera-0 frame (a pure x offset, from P[camera][0, 3])."""
         P = self.P[camera]
