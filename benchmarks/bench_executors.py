@@ -7,7 +7,7 @@ relative pose) x the 7 conditions of `--corruption every` x 2 seeds (14 cells of
 the executor's cost shows rather than the model's. Each executor runs the whole grid into a fresh output
 folder (`run_grid`: store writes included):
 
-- local-1:      `LocalExecutor(1)`, in this process;
+- local-1:      `LocalExecutor(1)`: the envs in this process, each cell's model in its worker process;
 - local-N:      `LocalExecutor(N)`, a process pool of --cpus workers (forked, so the pool start is cheap);
 - ray-N:        `RayExecutor` on a local Ray instance of --cpus CPUs, started once before timing
                 (its start-up is reported apart); one Ray task per cell.

@@ -6,7 +6,13 @@
 Modules (flat):
 
 - `records`   loading records from results stores and entries folders, validated against `schema.json`
-- `build`     the boards (one per dataset and protocol): rows = models, the columns, mCE, Markdown
+- `build`     the boards (one per protocol, and per dataset group for other records): rows, ranks, runs table
+- `units`     a board's grid and each model's cells on it as (sequence, seed, condition) arrays
+- `rowfigures` the figures of a row (which cells each needs), mCE and relative mCE, the columns
+- `stats`     bootstrap intervals over (sequence, seed) units, ImageNet-C's mCE, the paired test, formats
+- `values`    a table cell (number, interval, "failed", missing) and a column
+- `captions`  a board's caption: protocol, grid, and how figures, intervals, ranks and mCE are defined
+- `markdown`  LEADERBOARD.md (every text from records escaped)
 - `figures`   per-corruption bars and the paper's Fig. 4 (`viobench.plots.fig4`) as PNG bytes
 - `html`      the self-contained, sortable index.html
 - `reference` the paper's reported figures (`reference/table*.csv`), shown apart and never ranked

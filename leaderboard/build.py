@@ -1,39 +1,33 @@
-"""The leaderboard model: one board per dataset and protocol, built from result records.
+"""The leaderboard model: one board per protocol (and per dataset group for the other records), from records.
 
     build_boards(records, reference_model="stereo-vo") -> [Board]
-    to_markdown(boards, reference_tables) -> str
+    build_board(records, reference_model, protocol=None) -> Board
 
-A board is one (dataset, alignment) group (`viobench.tables.dataset_label`: the dataset source, plus the
-frame slice for runs on part of a sequence); two groups are never mixed. Rows are models, measured and
-submitted alike (a submitted row is marked); columns:
+Boards: one per named protocol (`viobench.protocols.PROTOCOLS`) that has records, smallest first; a record can
+be a cell of several (`full` contains `paper`), and a protocol whose records are all cells of a smaller one
+already shown (`full` while every record is at the paper's setting) gets no board of its own. Records of no
+protocol go to one board per (dataset, alignment) group (`viobench.tables.dataset_label`), whose grid is what
+its records hold. Rows are models, measured and submitted alike (a submitted row is marked); columns:
 
-- clean ATE-trans and RPE-trans (condition "none");
-- ATE-trans under each corruption stored in the group;
-- the mean over the corruptions (ATE-trans), the relative degradation versus the same model's clean
-  ATE-trans, ``(E_c - E_clean) / E_clean``, as its mean and its worst (largest) value over corruptions;
-- mCE (%): in the spirit of ImageNet-C's mean corruption error, each corruption's ATE-trans divided by the
-  reference model's ATE-trans under the same corruption, averaged over corruptions (100 % = as robust as
-  the reference; the reference model is stated on the board);
-- KITTI t_rel (%) and r_rel (deg/100 m) on the clean run;
-- ms/frame (the model's own time, mean over its runs in the group; self-reported for submissions) and the
-  parameter count where the record states one.
+- rank, model, cells (n of the grid's m);
+- clean ATE-trans and RPE-trans; ATE-trans under each corruption (the mean over its severities);
+- the mean ATE-trans over corruptions, and the p value of the paired test against the ranked row above;
+- relative degradation ``(E_c - E_clean) / E_clean``, its mean and worst over corruptions;
+- mCE and relative mCE (ImageNet-C) against the reference model, on ATE-trans and on KITTI t_rel;
+- KITTI t_rel and r_rel (clean); ms/frame (mean over the model's runs) and the parameter count.
 
-Every figure is first the mean over seeds (per sequence), then the mean over the group's sequences; a value
-needs every sequence of the group, otherwise it shows "-" (not run). A cell any of whose runs failed shows
-"failed" (the reasons are listed under the board), sorts after every number, and makes the derived columns
-(mean, degradation, mCE) "failed" too. Rows are ranked by the mean over corruptions (lower is better).
-
-Every text of the Markdown that comes from records (model names, conditions, a submission's authors and url,
-failure reasons, file names) goes through `md_escape`: HTML-escaped and with Markdown's link, image, emphasis,
-code and table characters escaped, on one line. A submission's url is shown only where it is an http(s) URL
-(`safe_url`).
+Every figure is the mean over (sequence, seed) units with its 95 % percentile-bootstrap interval
+(`leaderboard.stats`), over the seeds the row has on every sequence for every condition the figure needs
+("-" where there is none); a failed cell among them makes it "failed" (the reasons are listed under the
+board). Only rows with every cell of the grid are ranked, by the mean ATE-trans over corruptions; a row not
+significantly different from the ranked row above (two-sided Wilcoxon signed-rank test on the per-unit
+differences, level `stats.ALPHA`) shares its rank, shown "=k"; complete rows with a failed cell rank after the
+others, together. Markdown: `leaderboard.markdown`.
 """
 
 from __future__ import annotations
 
-import html
 import math
-import re
 import unicodedata
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -42,52 +36,19 @@ from urllib.parse import urlsplit
 import numpy as np
 import pandas as pd
 
-from viobench.tables import CLEAN, METRIC_LABELS, aggregate, fmt_num, order_conditions, records_frame
+from viobench.protocols import PROTOCOLS, Protocol
+from viobench.tables import DAGGER, METRIC_LABELS, aggregate, records_frame
 
 from viobench.leaderboard.records import is_submitted
+from viobench.leaderboard.rowfigures import Figures, columns
+from viobench.leaderboard.stats import ALPHA, fmt_p, paired_p
+from viobench.leaderboard.units import model_cells, observed_grid, protocol_coords, protocol_grid, record_coords
+from viobench.leaderboard.values import FAILED, MISSING, OK, Column, Value, failed, num
 
-METRICS = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct", "r_rel_deg_per_100m")
+METRICS = ("ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct",
+           "r_rel_deg_per_100m")
 DEFAULT_REFERENCE = "stereo-vo"
-OK, FAILED, MISSING = "ok", "failed", "missing"
-
-
-@dataclass
-class Value:
-    """One cell: a number, 'failed' or missing; `text` is how it is shown, `sort` the key for sorting."""
-
-    state: str
-    value: float | None = None
-    text: str = "-"
-
-    @property
-    def sort(self) -> str:
-        if self.state == FAILED:
-            return "Infinity"
-        if self.state != OK or self.value is None:
-            return ""
-        return repr(float(self.value))
-
-
-def num(v: float | None, fmt=fmt_num) -> Value:
-    if v is None or not math.isfinite(v):
-        return Value(MISSING)
-    return Value(OK, float(v), fmt(float(v)))
-
-
-def failed() -> Value:
-    return Value(FAILED, None, "failed")
-
-
-def fmt_pct(v: float) -> str:
-    return f"{100.0 * v:.2f}"
-
-
-@dataclass
-class Column:
-    key: str
-    label: str
-    kind: str = "num"       # "num" or "text"
-    help: str = ""
+_SHORT = {"ate_trans_m": "ATE-trans", "t_rel_pct": "t_rel"}
 
 
 @dataclass
@@ -95,8 +56,11 @@ class Row:
     model: str
     provenance: str          # "measured" or "submitted"
     values: dict[str, Value]
-    rank: int | None = None
+    rank: int | None = None  # None: not ranked (cells missing)
     info: str = ""           # e.g. the submission's authors and url
+    cells: int = 0           # cells of the grid the row has (failed ones included)
+    tied: bool = False       # shares the rank of the row above (their difference is not significant)
+    p_above: float | None = None
 
 
 @dataclass
@@ -106,58 +70,32 @@ class Board:
     alignment: str
     sequences: list[str]
     conditions: list[str]
-    seeds: list[int]
+    seeds: list[Any]
     reference_model: str | None
     columns: list[Column]
     rows: list[Row]
     notes: list[str] = field(default_factory=list)
     records: pd.DataFrame = field(default_factory=pd.DataFrame)   # one row per record (the "all runs" table)
-    cells: pd.DataFrame = field(default_factory=pd.DataFrame)     # tables.aggregate of the group
+    cells: pd.DataFrame = field(default_factory=pd.DataFrame)     # tables.aggregate of the board's records
+    protocol: Protocol | None = None
+    corruptions: list[str] = field(default_factory=list)
+    cells_per_model: int = 0
+    left_out: dict[str, list[str]] = field(default_factory=dict)  # relative mCE: corruptions left out, per metric
 
     @property
     def title(self) -> str:
-        return f"{self.dataset}, {self.alignment} alignment"
+        base = f"{self.dataset}, {self.alignment} alignment"
+        return f"Protocol {self.protocol.name}: {base}" if self.protocol else base
 
     @property
     def slug(self) -> str:
-        return "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in f"{self.dataset}_{self.alignment}")
+        text = f"{self.protocol.name}_" if self.protocol else ""
+        return "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in f"{text}{self.dataset}_{self.alignment}")
 
     def caption(self) -> list[str]:
-        src = ("the embedded dataset: real KITTI poses, IMU and calibration with images rendered by viobench "
-               "(not real KITTI images)" if self.source == "embedded-rendered" else
-               "real KITTI odometry" if self.source == "kitti" else self.source)
-        ref = (f"mCE: corruption errors (ATE-trans) normalised by {self.reference_model}'s, averaged over "
-               "corruptions (100 = as robust as the reference)" if self.reference_model else
-               "mCE: not computed (the reference model has no complete runs in this group)")
-        return [f"Dataset: {src}. Protocol: ATE/RPE after {self.alignment} alignment; KITTI t_rel/r_rel unaligned.",
-                f"Sequences {', '.join(self.sequences)}; seeds {', '.join(map(str, self.seeds)) or '-'}; every "
-                "figure is the mean over seeds, then over sequences. ATE/RPE in m, t_rel in %, r_rel in deg/100 m.",
-                f"{ref}. Ranked by the mean ATE-trans over corruptions (lower is better); "
-                "'failed': a run failed (see the notes); '-': not run."]
+        from viobench.leaderboard.captions import board_caption
 
-
-def _label(cond: str) -> str:
-    from viobench.plots import condition_name
-
-    return condition_name(cond)
-
-
-def _mean_over_sequences(cells: pd.DataFrame, model: str, cond: str, metric: str,
-                         sequences: list[str], notes: list[str]) -> Value:
-    c = cells[(cells["model"] == model) & (cells["condition"] == cond)]
-    if c.empty:
-        return Value(MISSING)
-    if c["failed"].any():
-        for r in c[c["failed"]].itertuples(index=False):
-            for reason in r.reasons:
-                n = f"{model}, {_label(cond)}, sequence {r.sequence}, {reason}"
-                if n not in notes:
-                    notes.append(n)
-        return failed()
-    per = c.groupby("sequence")[metric].mean()
-    if set(per.index) != set(sequences) or per.isna().any():
-        return Value(MISSING)
-    return num(float(per.reindex(sequences).mean()))
+        return board_caption(self)
 
 
 def _ms_per_frame(recs: list[Any]) -> Value:
@@ -205,90 +143,93 @@ def submission_info(recs: list[Any]) -> str:
     return ", ".join(x for x in (text, safe_url(s.get("url"))) if x)
 
 
-def _rank_key(row: Row) -> tuple:
-    v = row.values["mean_corrupted"]
-    return (0, v.value, row.model) if v.state == OK else (1 if v.state == FAILED else 2, 0.0, row.model)
+def _rank(rows: list[Row], key: dict[str, Value], units: dict[str, np.ndarray], complete: set[str]) -> list[Row]:
+    """Rows in board order, ranks set: complete rows by the ranking figure `key` (ties by the paired test on
+    their per-unit figures `units`), then complete rows with a failed cell (sharing one rank), then the rest
+    unranked."""
+    numeric = sorted((r for r in rows if r.model in units), key=lambda r: (key[r.model].value, r.model))
+    for i, r in enumerate(numeric):
+        if i == 0:
+            r.rank = 1
+            continue
+        above = numeric[i - 1]
+        r.p_above = paired_p(units[above.model], units[r.model])
+        r.tied = r.p_above >= ALPHA
+        r.rank = above.rank if r.tied else i + 1
+    failing = sorted((r for r in rows if r.model in complete and key[r.model].state == FAILED),
+                     key=lambda r: r.model)
+    for r in failing:
+        r.rank, r.tied = len(numeric) + 1, len(failing) > 1
+    state = {OK: 0, FAILED: 1, MISSING: 2}
+    rest = sorted((r for r in rows if r.rank is None),
+                  key=lambda r: (-r.cells, state[key[r.model].state], key[r.model].value or 0.0, r.model))
+    return numeric + failing + rest
 
 
-def build_board(recs: list[Any], reference_model: str | None = DEFAULT_REFERENCE) -> Board:
-    """The board of one group's records (all of the same `dataset_label` and alignment)."""
+def build_board(recs: list[Any], reference_model: str | None = DEFAULT_REFERENCE,
+                protocol: Protocol | None = None) -> Board:
+    """The board of `recs`: the cells of `protocol`, or (None) one group's records, all of one `dataset_label`
+    and alignment, on the grid they hold."""
+    recs = sorted(recs, key=lambda r: (r.model["name"], *map(str, record_coords(r)), r.cell_hash))
+    grid = protocol_grid(protocol) if protocol else observed_grid(recs)
+    cells_of = model_cells(recs, grid, protocol_coords(protocol) if protocol else record_coords, METRICS)
     df = records_frame(recs)
-    cells = aggregate(df, METRICS)
-    dataset, alignment = df["dataset"].iloc[0], df["alignment"].iloc[0]
-    sequences = sorted(set(df["sequence"]))
-    conditions = order_conditions(df["condition"])
-    corruptions = [c for c in conditions if c != CLEAN]
-    notes: list[str] = []
-    models = sorted(set(df["model"]))
+    models = sorted(cells_of)
     by_model = {m: [r for r in recs if r.model["name"] == m] for m in models}
-
-    def ate(m: str, cond: str) -> Value:
-        return _mean_over_sequences(cells, m, cond, "ate_trans_m", sequences, notes)
-
-    ref = reference_model if reference_model in models else None
-    ref_ate = {c: ate(ref, c) for c in corruptions} if ref else {}
-    if ref and not all(v.state == OK and v.value > 0 for v in ref_ate.values()):
-        ref = None
-    columns = [Column("rank", "Rank", help="by the mean ATE-trans over corruptions"),
-               Column("model", "Model", "text"),
-               Column("clean_ate", "Clean ATE-trans (m)", help="ATE-trans, condition none"),
-               Column("clean_rpe", "Clean RPE-trans (m)", help="RPE-trans, condition none")]
-    columns += [Column(f"ate:{c}", f"{_label(c)} ATE-trans (m)", help=f"ATE-trans under {c}") for c in corruptions]
-    columns += [Column("mean_corrupted", "Mean over corruptions ATE-trans (m)"),
-                Column("rel_mean", "Rel. degradation mean (%)", help="mean of (E_c - E_clean) / E_clean"),
-                Column("rel_worst", "Rel. degradation worst (%)", help="max of (E_c - E_clean) / E_clean"),
-                Column("mce", f"mCE vs {ref} (%)" if ref else "mCE (%)",
-                       help="mean over corruptions of E_c / E_c(reference), ATE-trans"),
-                Column("t_rel", "KITTI t_rel (%)", help="clean run"),
-                Column("r_rel", "KITTI r_rel (deg/100m)", help="clean run"),
-                Column("ms", "ms/frame"),
-                Column("params", "Parameters")]
-    rows = []
+    ref = reference_model if reference_model in cells_of else None
+    fig = Figures(grid, cells_of.get(ref) if ref else None)
+    ref = ref if fig.ref is not None else None
+    notes: list[str] = []
+    clean = [grid.clean] if grid.clean is not None else []
+    rows: list[Row] = []
+    ranking: dict[str, Value] = {}
+    units: dict[str, np.ndarray] = {}
     for m in models:
-        v: dict[str, Value] = {}
-        clean = ate(m, CLEAN)
-        v["clean_ate"] = clean
-        v["clean_rpe"] = _mean_over_sequences(cells, m, CLEAN, "rpe_trans_m", sequences, notes)
-        per = {c: ate(m, c) for c in corruptions}
-        for c in corruptions:
-            v[f"ate:{c}"] = per[c]
-        states = {x.state for x in per.values()}
-        if not corruptions or MISSING in states:
-            v["mean_corrupted"] = v["rel_mean"] = v["rel_worst"] = v["mce"] = Value(MISSING)
-        elif FAILED in states:
-            v["mean_corrupted"] = v["rel_mean"] = v["rel_worst"] = v["mce"] = failed()
-        else:
-            e = np.array([per[c].value for c in corruptions])
-            v["mean_corrupted"] = num(float(e.mean()))
-            if clean.state == OK and clean.value > 0:
-                rel = (e - clean.value) / clean.value
-                v["rel_mean"], v["rel_worst"] = num(float(rel.mean()), fmt_pct), num(float(rel.max()), fmt_pct)
-            else:
-                v["rel_mean"] = v["rel_worst"] = failed() if clean.state == FAILED else Value(MISSING)
-            if ref:
-                ce = e / np.array([ref_ate[c].value for c in corruptions])
-                v["mce"] = num(float(ce.mean()), fmt_pct)
-            else:
-                v["mce"] = Value(MISSING)
-        v["t_rel"] = _mean_over_sequences(cells, m, CLEAN, "t_rel_pct", sequences, notes)
-        v["r_rel"] = _mean_over_sequences(cells, m, CLEAN, "r_rel_deg_per_100m", sequences, notes)
+        mc = cells_of[m]
+        notes += [f"{m}, {n}" for n in mc.reasons]
+        if mc.repeated:
+            notes.append(f"{m}: {mc.repeated} cell(s) with more than one record (their values averaged)")
+        v: dict[str, Value] = {"cells": Value(OK, float(mc.n_cells), f"{mc.n_cells} of {grid.cells_per_model}")}
+        v["clean_ate"] = fig.condition(mc, clean) if clean else Value(MISSING)
+        v["clean_rpe"] = fig.condition(mc, clean, "rpe_trans_m") if clean else Value(MISSING)
+        for c, g in grid.corruptions.items():
+            v[f"ate:{c}"] = fig.condition(mc, g)
+        v["mean_corrupted"] = fig.mean_corrupted(mc) if fig.cols else Value(MISSING)
+        v["rel_mean"], v["rel_worst"] = ((fig.degradation(mc, False), fig.degradation(mc, True)) if clean and fig.cols
+                                         else (Value(MISSING), Value(MISSING)))
+        for k, metric in (("mce", "ate_trans_m"), ("mce_t_rel", "t_rel_pct")):
+            v[k] = fig.mce(mc, metric, relative=False)
+            v[f"r{k}"] = fig.mce(mc, metric, relative=True)
+        v["t_rel"] = fig.condition(mc, clean, "t_rel_pct") if clean else Value(MISSING)
+        v["r_rel"] = fig.condition(mc, clean, "r_rel_deg_per_100m") if clean else Value(MISSING)
         v["ms"] = _ms_per_frame(by_model[m])
         p = parameters_of(by_model[m])
         v["params"] = Value(MISSING) if p is None else Value(OK, float(p), _fmt_params(p))
+        ranking[m] = v["mean_corrupted"] if fig.cols else v["clean_ate"]
+        if mc.complete and ranking[m].state == OK:
+            units[m] = fig.rank_units(mc)
         sub = any(is_submitted(r) for r in by_model[m])
-        info = submission_info(by_model[m]) if sub else ""
-        rows.append(Row(m, "submitted" if sub else "measured", v, info=info))
-    rows.sort(key=_rank_key)
-    for i, r in enumerate(rows, 1):
-        r.rank = i
-        r.values["rank"] = Value(OK, float(i), str(i))
+        rows.append(Row(m, "submitted" if sub else "measured", v, info=submission_info(by_model[m]) if sub else "",
+                        cells=mc.n_cells))
+    rows = _rank(rows, ranking, units, {m for m, mc in cells_of.items() if mc.complete})
+    for r in rows:
+        r.values["rank"] = (Value(MISSING, None, "-") if r.rank is None else
+                            Value(OK, float(r.rank), f"={r.rank}" if r.tied else str(r.rank)))
+        r.values["p_above"] = Value(MISSING) if r.p_above is None else Value(OK, r.p_above, fmt_p(r.p_above))
         r.values["model"] = Value(OK, None, r.model + (" (submitted)" if r.provenance == "submitted" else ""))
-    seeds = sorted({int(s) for s in df["seed"].dropna()})
     full = df.copy()
     full["provenance"] = ["submitted" if is_submitted(r) else "measured" for r in recs]
     full["ms_per_frame"] = [r.timing.get("ms_per_frame") for r in recs]
-    return Board(dataset, df["source"].iloc[0], alignment, sequences, conditions, seeds, ref, columns, rows, notes,
-                 full, cells)
+    if full["ill_conditioned"].any():   # tables.records_frame: scoring.ate_rot_ill_conditioned of each record
+        notes.append(f"{int(full['ill_conditioned'].sum())} run(s) had an ill-conditioned positional alignment "
+                     f"(metrics.alignment_conditioning): their ATE-rot, marked {DAGGER} in the runs table, is an "
+                     "artefact of the alignment; see ATE-rot origin")
+    names = list(grid.corruptions)
+    left_out = {_SHORT[m]: [c for c, k in zip(names, fig.keep[m]) if not k] for m in fig.keep} if ref else {}
+    return Board(df["dataset"].iloc[0] if not protocol else protocol.dataset, df["source"].iloc[0],
+                 protocol.alignment if protocol else df["alignment"].iloc[0], list(grid.sequences),
+                 list(grid.conditions), list(grid.seeds), ref, columns(grid, ref), rows, notes, full,
+                 aggregate(df, METRICS), protocol, names, grid.cells_per_model, left_out)
 
 
 def _normalise(r: Any) -> Any:
@@ -310,8 +251,24 @@ def group_records(records: Iterable[Any]) -> dict[tuple[str, str], list[Any]]:
     return dict(sorted(groups.items()))
 
 
+def protocol_records(records: Iterable[Any]) -> tuple[dict[str, list[Any]], list[Any]]:
+    """The records of each protocol that gets a board (smallest protocol first), and the records of none."""
+    records = [_normalise(r) for r in records]
+    members = {name: [r for r in records if protocol_coords(p)(r) is not None]
+               for name, p in sorted(PROTOCOLS.items(), key=lambda kv: kv[1].cells_per_model)}
+    shown: dict[str, list[Any]] = {}
+    for name, recs in members.items():
+        ids = {id(r) for r in recs}
+        if recs and not any(ids <= {id(r) for r in other} for other in shown.values()):
+            shown[name] = recs
+    inside = {id(r) for recs in members.values() for r in recs}
+    return shown, [r for r in records if id(r) not in inside]
+
+
 def build_boards(records: Iterable[Any], reference_model: str | None = DEFAULT_REFERENCE) -> list[Board]:
-    return [build_board(recs, reference_model) for recs in group_records(records).values()]
+    shown, rest = protocol_records(records)
+    boards = [build_board(recs, reference_model, PROTOCOLS[name]) for name, recs in shown.items()]
+    return boards + [build_board(recs, reference_model) for recs in group_records(rest).values()]
 
 
 # ------------------------------------------------------------------ the all-runs table
@@ -332,65 +289,10 @@ def run_rows(board: Board) -> list[dict[str, Value]]:
                "status": Value(OK, None, r.status)}
         for m in METRICS:
             row[m] = failed() if r.status != "ok" else num(getattr(r, m))
+        if r.ill_conditioned and row["ate_rot_deg"].state == OK:
+            row["ate_rot_deg"].text += f" {DAGGER}"
         ms = r.ms_per_frame
         row["ms_per_frame"] = num(ms, lambda v: f"{v:.2f}") if ms is not None else Value(MISSING)
         out.append(row)
     return out
 
-
-# ------------------------------------------------------------------ Markdown
-_MD_PUNCT = re.compile(r"([\\`*_\[\](){}!|])")   # backslash-escaped: CommonMark and Python-Markdown agree
-
-
-def md_escape(text: Any) -> str:
-    """`text` as literal Markdown inline text: one line, HTML-escaped, no link, image, emphasis, code or cell break."""
-    one_line = "".join(" " if unicodedata.category(ch) in ("Cc", "Zl", "Zp") else ch for ch in str(text))
-    return html.escape(_MD_PUNCT.sub(r"\\\1", one_line), quote=True).replace("~", "&#126;")
-
-
-def md_table(columns: list[Column], rows: list[dict[str, Value]]) -> list[str]:
-    out = ["| " + " | ".join(md_escape(c.label) for c in columns) + " |",
-           "|" + "|".join(":---" if c.kind == "text" else "---:" for c in columns) + "|"]
-    for r in rows:
-        out.append("| " + " | ".join(md_escape(r[c.key].text if c.key in r else "-") for c in columns) + " |")
-    return out
-
-
-def board_markdown(b: Board, images: dict[str, str] | None = None) -> str:
-    out = [f"## {md_escape(b.title)}", ""]
-    out += [f"_{md_escape(line)}_  " for line in b.caption()]
-    out[-1] = out[-1].rstrip()
-    out.append("")
-    out += md_table(b.columns, [r.values for r in b.rows])
-    subs = [r for r in b.rows if r.provenance == "submitted"]
-    if subs:
-        out += ["", "Submitted rows (trajectories from their authors, scored by viobench with the same metrics): "
-                + "; ".join(md_escape(r.model + (f" ({r.info})" if r.info else "")) for r in subs) + "."]
-    if b.notes:
-        out += ["", "Failures:", ""] + [f"- {md_escape(n)}" for n in b.notes]
-    for label, path in (images or {}).items():
-        out += ["", f"![{md_escape(label)}]({path})"]
-    out += ["", f"<details><summary>All {len(b.records)} runs of this board</summary>", ""]
-    out += md_table(RUN_COLUMNS, run_rows(b))
-    out += ["", "</details>", ""]
-    return "\n".join(out) + "\n"
-
-
-def to_markdown(boards: list[Board], reference: list[Any], images: dict[str, dict[str, str]] | None = None,
-                sources: list[str] | None = None, problems: list[str] | None = None) -> str:
-    from viobench.leaderboard.reference import reference_markdown
-
-    out = ["# viobench leaderboard", "",
-           "Measured by viobench from result records"
-           + (f" ({md_escape(', '.join(sources))})" if sources else "")
-           + ". One board per dataset and protocol; boards are never mixed. The paper's own figures follow "
-             "in a separate section: they were reported on real KITTI and are not re-run here, so they are "
-             "never ranked with the measured rows.", ""]
-    if not boards:
-        out += ["_No records._", ""]
-    for b in boards:
-        out.append(board_markdown(b, (images or {}).get(b.slug)))
-    if problems:
-        out += ["Skipped invalid record files:", ""] + [f"- {md_escape(p)}" for p in problems] + [""]
-    out.append(reference_markdown(reference))
-    return "\n".join(out)

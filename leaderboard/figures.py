@@ -1,7 +1,8 @@
 """The leaderboard's figures, as PNG bytes: per-corruption bars per board, and the paper's Fig. 4 per model.
 
-    corruption_bars(board) -> Figure       ATE-trans (mean over sequences) per condition, one bar per model;
-                                           and the relative degradation versus each model's clean run
+    corruption_bars(board) -> Figure       ATE-trans (the board's figure, with its 95 % interval as the error bar)
+                                           per condition, one bar per model; and the relative degradation
+                                           versus each model's clean run
     board_figures(board) -> {name: (title, png bytes)}
 
 Fig. 4 is `viobench.plots.fig4` itself (one figure per model of the board).
@@ -32,7 +33,7 @@ def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
 def corruption_bars(board: Board) -> Figure:
     from viobench.plots import condition_name
 
-    corrs = [c for c in board.conditions if c != CLEAN]
+    corrs = list(board.corruptions)   # a corruption's bar: the mean over its severities
     conds = [CLEAN] + corrs if CLEAN in board.conditions else corrs
     models = [r.model for r in board.rows]
     fig = Figure(figsize=(11.5, 4.2), dpi=DPI, layout="constrained")
@@ -43,7 +44,7 @@ def corruption_bars(board: Board) -> Figure:
         for ax, keys, scale in ((ax1, ["clean_ate" if c == CLEAN else f"ate:{c}" for c in conds], 1.0),
                                 (ax2, [f"ate:{c}" for c in corrs], None)):
             xs = np.arange(len(keys)) - 0.4 + width * (j + 0.5)
-            h = []
+            h, err = [], []
             for k in keys:
                 v = row.values.get(k)
                 if v is None or v.state != OK:
@@ -53,24 +54,28 @@ def corruption_bars(board: Board) -> Figure:
                     h.append(100.0 * (v.value - c.value) / c.value if c.state == OK and c.value > 0 else np.nan)
                 else:
                     h.append(v.value)
-            ax.bar(xs, h, width, label=row.model, color=f"C{j}", edgecolor="black", linewidth=0.4)
+                ok = scale is not None and v is not None and v.state == OK and v.lo is not None
+                err.append((v.value - v.lo, v.hi - v.value) if ok else (0.0, 0.0))
+            yerr = np.array(err).T if any(e != (0.0, 0.0) for e in err) else None
+            ax.bar(xs, h, width, yerr=yerr, capsize=2, error_kw={"lw": 0.6}, label=row.model, color=f"C{j}",
+                   edgecolor="black", linewidth=0.4)
             for xi, k in zip(xs, keys):
                 v = row.values.get(k)
                 if v is not None and v.state == FAILED:
                     ax.text(xi, 0, " failed", rotation=90, ha="center", va="bottom", fontsize=7, color="red")
     ax1.set_xticks(np.arange(len(conds)), [condition_name(c) for c in conds], rotation=30, ha="right", fontsize=8)
-    ax1.set_ylabel("ATE-trans (m), mean over sequences")
+    ax1.set_ylabel("ATE-trans (m), mean over cells")
     heights = [b.get_height() for b in ax1.patches if np.isfinite(b.get_height()) and b.get_height() > 0]
     if heights and max(heights) / min(heights) > 100:  # models orders of magnitude apart: a log axis shows all
         ax1.set_yscale("log")
-        ax1.set_ylabel("ATE-trans (m, log scale), mean over sequences")
+        ax1.set_ylabel("ATE-trans (m, log scale), mean over cells")
     ax2.set_xticks(np.arange(len(corrs)), [condition_name(c) for c in corrs], rotation=30, ha="right", fontsize=8)
     ax2.set_ylabel("relative degradation vs clean (%)")
     ax2.axhline(0, color="black", lw=0.6)
     for ax in (ax1, ax2):
         ax.grid(axis="y", alpha=0.3)
     fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncols=min(len(models), 6), fontsize=8)
-    fig.suptitle(f"Per-corruption ATE-trans: {board.title}", fontsize=10)
+    fig.suptitle(f"Per-corruption ATE-trans: {board.title} (whiskers: 95 % bootstrap interval)", fontsize=10)
     return fig
 
 

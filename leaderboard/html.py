@@ -5,8 +5,11 @@
 It opens from disk, needs no server and loads nothing. Every board table is sortable: a header is a button;
 clicking sorts by that column (numbers numerically, "failed" after every number, "-" last in both
 directions) and sets `aria-sort` on the header. Every numeric cell carries its full-precision value in
-`data-sort` (what the tests read back). The paper's reported figures are a separate section, not sortable
-and not ranked.
+`data-sort` (what the tests read back), and a figure's 95 % interval follows it in a `span.ci` (its bounds in
+`data-lo`, `data-hi`). A board shows its main columns by default (`COMPACT`: rank, model, cells, the clean and
+the mean corrupted ATE, the test against the row above, mCE and relative mCE, t_rel, ms/frame), so that it
+fits a 1366 px window; a button above it shows all its columns (the first two stay sticky when it scrolls).
+The paper's reported figures are a separate section, not sortable and not ranked.
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ table.leaderboard tbody th { position: sticky; left: 0; background: #fff; z-inde
 table.leaderboard thead th:nth-child(2) { position: sticky; left: 0; z-index: 2; }
 thead th { max-width: 9em; }
 td.failed { color: var(--fail); font-weight: 600; }
+table.compact .x { display: none; }
+button.columns { font: inherit; margin: 0.4rem 0 0; padding: 0.15rem 0.6rem; cursor: pointer; }
+span.ci { display: block; color: var(--muted); font-size: 0.85em; }
+tr.unranked th, tr.unranked td { color: var(--muted); }
 .badge { display: inline-block; font-size: 0.75em; padding: 0 0.35em; border-radius: 0.3em; margin-left: 0.3em;
          background: #ffe08a; color: #4d3800; }
 figure { margin: 1rem 0; } figure img { max-width: 100%; height: auto; border: 1px solid var(--line); }
@@ -83,6 +90,15 @@ JS = r"""
     });
     keyed.forEach(function (k) { body.appendChild(k[2]); });
   }
+  var toggles = document.querySelectorAll("button.columns");
+  Array.prototype.forEach.call(toggles, function (button) {
+    button.addEventListener("click", function () {
+      var table = document.getElementById(button.getAttribute("aria-controls"));
+      var full = table.classList.toggle("compact") === false;
+      button.setAttribute("aria-pressed", full ? "true" : "false");
+      button.textContent = full ? button.getAttribute("data-less") : button.getAttribute("data-more");
+    });
+  });
   var tables = document.querySelectorAll("table.sortable");
   Array.prototype.forEach.call(tables, function (table) {
     var heads = table.tHead.rows[0].cells;
@@ -95,20 +111,34 @@ JS = r"""
 """
 
 
-def _cell(c: Column, v: Value | None) -> str:
+# the columns a board shows by default, so that it fits a 1366 px window; the others behind a toggle
+COMPACT = ("rank", "model", "cells", "clean_ate", "mean_corrupted", "p_above", "mce", "rmce", "t_rel", "ms")
+
+
+def _extra(c: Column, compact: tuple[str, ...] | None) -> bool:
+    return compact is not None and c.key not in compact
+
+
+def _cell(c: Column, v: Value | None, compact: tuple[str, ...] | None = None) -> str:
     v = v or Value("missing")
-    cls = ["num" if c.kind == "num" else "text"] + (["failed"] if v.state == "failed" else [])
+    cls = (["num" if c.kind == "num" else "text"] + (["failed"] if v.state == "failed" else [])
+           + (["x"] if _extra(c, compact) else []))
     sort = v.sort if c.kind == "num" else v.text
+    ci = ""
+    if v.interval:
+        bounds = "".join(f' data-{k}="{x!r}"' for k, x in (("lo", v.lo), ("hi", v.hi)) if x is not None)
+        ci = f' <span class="ci"{bounds}>{escape(v.interval)}</span>'
     return (f'<td class="{" ".join(cls)}" data-key="{escape(c.key)}" data-sort="{escape(sort)}">'
-            f"{escape(v.text)}</td>")
+            f"{escape(v.text)}{ci}</td>")
 
 
-def _head(columns: list[Column], sortable: bool = True) -> str:
+def _head(columns: list[Column], sortable: bool = True, compact: tuple[str, ...] | None = None) -> str:
     out = []
     for c in columns:
         title = f' title="{escape(c.help)}"' if c.help else ""
+        x = ' class="x"' if _extra(c, compact) else ""
         if sortable:
-            out.append(f'<th scope="col" data-key="{escape(c.key)}" data-type="{c.kind}" aria-sort="none"{title}>'
+            out.append(f'<th scope="col"{x} data-key="{escape(c.key)}" data-type="{c.kind}" aria-sort="none"{title}>'
                        f'<button type="button">{escape(c.label)}</button></th>')
         else:
             out.append(f'<th scope="col"{title}>{escape(c.label)}</th>')
@@ -123,10 +153,18 @@ def _img(title: str, png: bytes) -> str:
 
 def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) -> str:
     out = [f'<section class="board" id="board-{escape(b.slug)}" data-dataset="{escape(b.dataset)}" '
-           f'data-alignment="{escape(b.alignment)}">', f"<h2>{escape(b.title)}</h2>"]
+           f'data-alignment="{escape(b.alignment)}" data-protocol="{escape(b.protocol.name if b.protocol else "")}">',
+           f"<h2>{escape(b.title)}</h2>"]
     out += [f'<p class="caption">{escape(line)}</p>' for line in b.caption()]
-    out.append(f'<div class="scroll"><table class="sortable leaderboard" data-board="{escape(b.slug)}">')
-    out.append(_head(b.columns))
+    compact = COMPACT if any(c.key not in COMPACT for c in b.columns) else None
+    if compact is not None:
+        n = len(b.columns)
+        out.append(f'<button type="button" class="columns" aria-controls="table-{escape(b.slug)}" aria-pressed="false" '
+                   f'data-more="Show all {n} columns" data-less="Show the main columns only">Show all {n} columns'
+                   "</button>")
+    out.append(f'<div class="scroll"><table id="table-{escape(b.slug)}" class="sortable leaderboard'
+               f'{" compact" if compact else ""}" data-board="{escape(b.slug)}">')
+    out.append(_head(b.columns, compact=compact))
     out.append("<tbody>")
     for r in b.rows:
         cells = []
@@ -137,9 +175,10 @@ def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) ->
                 cells.append(f'<th scope="row" class="text" data-key="model" data-sort="{escape(r.model)}"{info}>'
                              f"{escape(r.model)}{badge}</th>")
             else:
-                cells.append(_cell(c, r.values.get(c.key)))
-        out.append(f'<tr class="{r.provenance}" data-model="{escape(r.model)}" data-provenance="{r.provenance}">'
-                   + "".join(cells) + "</tr>")
+                cells.append(_cell(c, r.values.get(c.key), compact))
+        cls = r.provenance + ("" if r.rank is not None else " unranked")
+        out.append(f'<tr class="{cls}" data-model="{escape(r.model)}" data-provenance="{r.provenance}" '
+                   f'data-cells="{r.cells}">' + "".join(cells) + "</tr>")
     out.append("</tbody></table></div>")
     subs = [r for r in b.rows if r.provenance == "submitted"]
     if subs:
@@ -147,7 +186,8 @@ def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) ->
                    "viobench with the same metrics (" + escape("; ".join(
                        r.model + (f" - {r.info}" if r.info else "") for r in subs)) + ").</p>")
     if b.notes:
-        out.append("<h3>Failures</h3><ul>" + "".join(f"<li>{escape(n)}</li>" for n in b.notes) + "</ul>")
+        out.append("<h3>Notes (failed runs and other remarks)</h3><ul>"
+                   + "".join(f"<li>{escape(n)}</li>" for n in b.notes) + "</ul>")
     for title, png in (figures or {}).values():
         out.append(_img(title, png))
     runs = run_rows(b)
@@ -189,13 +229,15 @@ def reference_html(tables: list[RefTable]) -> str:
 def to_html(boards: list[Board], reference: list[RefTable], figures: dict[str, dict[str, tuple[str, bytes]]] | None = None,
             sources: list[str] | None = None, problems: list[str] | None = None, generated: str = "") -> str:
     figures = figures or {}
-    nav = "".join(f'<li><a href="#board-{escape(b.slug)}">{escape(b.title)}</a> ({len(b.rows)} models)</li>'
-                  for b in boards)
+    nav = "".join(f'<li><a href="#board-{escape(b.slug)}">{escape(b.title)}</a> ({len(b.rows)} models, '
+                  f"{sum(r.rank is not None for r in b.rows)} ranked)</li>" for b in boards)
     nav += "<li><a href=\"#reference\">The paper's reported figures (not re-run)</a></li>"
     body = ["<h1>viobench leaderboard</h1>",
             '<p>Visual-inertial odometry under sensor degradation, measured by viobench from result records'
-            + (f" ({escape(', '.join(sources))})" if sources else "") + ". One board per dataset and protocol; "
-            "boards are never mixed. Click a column header to sort.</p>",
+            + (f" ({escape(', '.join(sources))})" if sources else "") + ". One board per named protocol "
+            "(and per dataset and alignment for records of none); boards are never mixed. Every figure carries its "
+            "95 % interval in brackets; only rows with every cell of the board are ranked. Click a column header "
+            "to sort.</p>",
             f'<p class="caption">{escape(generated)}</p>' if generated else "",
             f"<nav><ul>{nav}</ul></nav>"]
     if not boards:

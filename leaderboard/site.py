@@ -15,12 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from viobench.leaderboard.build import (
-    DEFAULT_REFERENCE,
-    Board,
-    build_boards,
-    to_markdown,
-)
+from viobench.leaderboard.build import DEFAULT_REFERENCE, Board, build_boards
+from viobench.leaderboard.markdown import to_markdown
 from viobench.leaderboard.records import load_sources
 from viobench.leaderboard.reference import RefTable, load_reference
 

@@ -403,23 +403,23 @@ def cell_for(plan: Plan, it: Item, alignment: str):
 
 def score_item(plan: Plan, it: Item, alignment: str = "se3"):
     """The record of one checked pose file (not stored)."""
-    from viobench.geometry import invert
-    from viobench.metrics import evaluate_trajectory
     from viobench.cell_record import failed_record
+    from viobench.geometry import invert
+    from viobench.scoring import score
     from viobench.trajectory_io import read_kitti
 
     P = ground_truth(plan.dataset, it.sequence, plan.root)
     gt = invert(P[0]) @ P
     data = read_trajectory(it.path)
     est = read_kitti(it.path, expected_rows=len(P))
-    m = evaluate_trajectory(gt, est, alignment=alignment)
+    metrics = score(gt, est, alignment, None)  # degenerate positions: scored with `origin`, said in the record
     cell = cell_for(plan, it, alignment)
     rec = failed_record(cell, "not scored")
     meta = plan.meta
     sub = {**meta, "name": plan.name, **({"replaced": plan.replaced} if plan.replaced else {})}
     rec.model.update(source="submitted", requires=list(meta.get("requires") or []), submission=sub)
     rec.dataset.update(source=plan.dataset, frames=[0, len(P)], n_frames=len(P))
-    rec.metrics = {**m.values(), "units": dict(m.units), "detail": m.to_dict()}
+    rec.metrics = metrics
     rec.timing.update(ms_per_frame=meta.get("ms_per_frame"), frames=len(P))
     rec.status = {"state": "ok", "reason": None, "frame": None, "error_type": None, "provenance": "submitted"}
     rel = f"trajectories/{cell.cell_id}.kitti.txt"

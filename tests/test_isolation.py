@@ -189,6 +189,21 @@ def test_the_model_process_holds_none_of_the_runners_objects():
     assert not control.ok and "found" in control.reason and "Sequence (06) with poses" in control.reason
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["stereo-vo", "imu-only", "ukf-vio"])
+def test_records_equal_the_in_process_runner(prepared_04, model):
+    """The classical baselines give the same record (but for timing) and the same trajectory files, byte for
+    byte, in their worker process and in the runner's process."""
+    from viobench.cell_record import comparable_record
+
+    cell = make_cells([model], ["all"], sequences=["04"], frames=(0, 60), progress=False)[0]
+    a, b = run_cell(cell), run_cell(cell, isolation="none")
+    assert a.ok and b.ok, (a.reason, b.reason)
+    assert a.timing["isolation"] == "process" and b.timing["isolation"] == "none"
+    assert comparable_record(a) == comparable_record(b)
+    assert a.artifacts and a.artifacts == b.artifacts
+
+
 # ------------------------------------------------------------------ the command
 def run_cli(*argv: str) -> int:
     from viobench.cli import main

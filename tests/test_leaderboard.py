@@ -106,15 +106,15 @@ def md_board(text: str) -> tuple[list[str], list[list[str]]]:
 
 
 def close_to_text(text: str, value: float) -> bool:
-    """`text` is fmt_num(value): 4 decimals from 0.1 up, else 4 significant digits."""
-    v = float(text)
+    """`text` is fmt_num(value) (4 decimals from 0.1 up, else 4 significant digits), then its interval."""
+    v = float(text.split(" [")[0])
     return math.isclose(v, value, rel_tol=6e-4, abs_tol=6e-5 if abs(value) >= 0.1 else 0.0)
 
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lb")
-    recs = synthetic_records(MODELS, CONDITIONS, SEQS, seeds=(0, 1))
+    recs = synthetic_records(MODELS, CONDITIONS, SEQS, seeds=(0, 1, 2))   # every cell of protocol `paper`
     store = make_store(tmp / "store", recs)
     out = tmp / "out"
     assert run_cli(["leaderboard", "--results", str(store), "--out", str(out)]) == 0
@@ -147,7 +147,9 @@ def test_html_numbers_equal_the_records(grid):
     html = out / "index.html"
     rows = html_rows(html, "leaderboard")
     assert [a["data-model"] for a, _ in rows] == ["stereo-vo", "ukf-vio", "imu-only"]  # ranked by mean
+    assert [c["rank"][1] for _, c in rows] == ["1", "2", "3"]  # every per-cell difference has one sign
     ref = {c: expected(recs, "stereo-vo", c) for c in CORRS}
+    ref_clean = expected(recs, "stereo-vo", "none")
     for attrs, cells in rows:
         m = attrs["data-model"]
         clean = expected(recs, m, "none")
@@ -159,8 +161,12 @@ def test_html_numbers_equal_the_records(grid):
         rel = (per - clean) / clean
         assert math.isclose(float(cells["rel_mean"][0]), rel.mean(), rel_tol=1e-9)
         assert math.isclose(float(cells["rel_worst"][0]), rel.max(), rel_tol=1e-9)
-        mce = np.mean(per / np.array([ref[c] for c in CORRS]))
+        mce = np.mean(per / np.array([ref[c] for c in CORRS]))   # one severity: each sum has one term
         assert math.isclose(float(cells["mce"][0]), mce, rel_tol=1e-9)
+        rmce = np.mean([(v - clean) / (ref[c] - ref_clean) for c, v in zip(CORRS, per)])
+        assert math.isclose(float(cells["rmce"][0]), rmce, rel_tol=1e-9)
+        assert cells["cells"][1] == "63 of 63"
+        assert re.fullmatch(r"-?\d+\.\d \[-?\d+\.\d, -?\d+\.\d\]|> 1000 % \[.*\]", cells["mce"][1])
         ms = np.mean([r.timing["ms_per_frame"] for r in recs if r.model["name"] == m])
         assert math.isclose(float(cells["ms"][0]), ms, rel_tol=1e-12)
     assert float(dict((a["data-model"], c) for a, c in rows)["stereo-vo"]["mce"][0]) == pytest.approx(1.0)
@@ -196,7 +202,7 @@ def test_reference_section_is_apart_and_unranked(grid):
     p.feed(text)
     ref_tables = [rows for c, rows in p.tables if c == "reference"]
     assert len(ref_tables) == 3
-    assert 'id="reference"' in text and text.index('id="reference"') > text.rindex('class="sortable leaderboard"')
+    assert 'id="reference"' in text and text.index('id="reference"') > text.rindex('class="sortable leaderboard')
     assert 'class="sortable reference' not in text
     md = (out / "LEADERBOARD.md").read_text(encoding="utf-8")
     sec = md[md.index("# The paper's reported figures"):]
@@ -221,21 +227,23 @@ def test_boards_never_mix_datasets_or_alignments(tmp_path):
             + synthetic_records(MODELS[:2], ("none", "blur"), ("04",), source="kitti")
             + synthetic_records(MODELS[:1], ("none", "blur"), ("04",), alignment="sim3"))
     boards = build_boards(recs)
-    assert [(b.dataset, b.alignment, len(b.rows)) for b in boards] == [
-        ("embedded-rendered", "se3", 2), ("embedded-rendered", "sim3", 1), ("kitti", "se3", 2)]
+    assert [(b.protocol and b.protocol.name, b.dataset, b.alignment, len(b.rows)) for b in boards] == [
+        ("paper", "embedded-rendered", "se3", 2), (None, "embedded-rendered", "sim3", 1), (None, "kitti", "se3", 2)]
     for b in boards:
         assert len(b.records) == 2 * len(b.rows)
 
 
 def test_failed_cells_show_failed_and_sort_last(tmp_path):
-    recs = synthetic_records(MODELS, ("none", "blur", "all"), ("04", "07"), fail=[("ukf-vio", "blur", "07")])
+    recs = synthetic_records(MODELS, CONDITIONS, SEQS, seeds=(0, 1, 2), fail=[("ukf-vio", "blur", "07")])
     (b,) = build_boards(recs)
     row = next(r for r in b.rows if r.model == "ukf-vio")
     assert row.values["ate:blur"].text == "failed" and row.values["ate:blur"].sort == "Infinity"
     assert row.values["mean_corrupted"].text == "failed" and row.values["mce"].text == "failed"
     assert row.values["clean_ate"].state == "ok"
-    assert b.rows[-1].model == "ukf-vio"  # a failed row ranks after every complete one
-    assert any("synthetic failure" in n for n in b.notes)
+    assert row.values["cells"].text == "63 of 63"  # a failed cell is a cell
+    assert b.rows[-1].model == "ukf-vio" and row.rank == 3  # a failed row ranks after every complete one
+    assert [r.rank for r in b.rows] == [1, 2, 3]
+    assert any("synthetic failure" in n and "seed 2" in n for n in b.notes)
 
 
 def test_missing_sequence_is_not_averaged(tmp_path):

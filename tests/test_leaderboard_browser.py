@@ -103,7 +103,7 @@ def test_table_renders_sorts_and_screenshots(driver, page, tmp_path):
     assert _models(d) == sorted(MODELS) and head.get_attribute("aria-sort") == "none"
     # the displayed text equals the stored mean (the HTML was generated from the records)
     txt = d.find_element(By.CSS_SELECTOR, "table.leaderboard tr[data-model='stereo-vo'] td[data-key='mce']").text
-    assert txt == "100.00"
+    assert txt == "100.0\n[100.0, 100.0]"  # the mean, and its interval below it
     # the reference section: present, labelled, not sortable
     ref = d.find_element(By.ID, "reference")
     assert "reported on real KITTI, not re-run" in ref.text
@@ -112,3 +112,40 @@ def test_table_renders_sorts_and_screenshots(driver, page, tmp_path):
     assert imgs and all(d.execute_script("return arguments[0].naturalWidth", i) > 100 for i in imgs)
     shot = Path(os.environ.get("VIOBENCH_SCREENSHOT") or tmp_path / "leaderboard.png")
     assert d.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
+
+
+def _row_texts(d) -> dict[str, tuple[str, ...]]:
+    from selenium.webdriver.common.by import By
+
+    out = {}
+    for row in d.find_elements(By.CSS_SELECTOR, "table.leaderboard tbody tr"):
+        out[row.get_attribute("data-model")] = tuple(c.text for c in row.find_elements(By.CSS_SELECTOR, "td"))
+    return out
+
+
+def test_the_default_view_fits_1366_px_and_sorting_keeps_intervals(driver, page):
+    from selenium.webdriver.common.by import By
+
+    d = driver
+    d.set_window_size(1366, 900)
+    try:
+        d.get(page.html.resolve().as_uri())
+        width = d.execute_script("return document.documentElement.clientWidth")
+        assert d.execute_script("return document.documentElement.scrollWidth") <= width  # no page scrolling
+        box = d.find_element(By.CSS_SELECTOR, "section.board .scroll")
+        assert d.execute_script("return arguments[0].scrollWidth <= arguments[0].clientWidth", box)  # nor the table's
+        before = _row_texts(d)
+        assert any("[" in t for texts in before.values() for t in texts)  # intervals are shown
+        for key in ("mce", "clean_ate", "model"):
+            d.find_element(By.CSS_SELECTOR, f"table.leaderboard th[data-key='{key}'] button").click()
+            assert _row_texts(d) == before  # each value moved with its interval and its row
+        toggle = d.find_element(By.CSS_SELECTOR, "button.columns")
+        hidden = d.find_elements(By.CSS_SELECTOR, "table.leaderboard thead th.x")
+        assert hidden and not any(h.is_displayed() for h in hidden)
+        toggle.click()
+        assert toggle.get_attribute("aria-pressed") == "true" and all(h.is_displayed() for h in hidden)
+        assert d.execute_script("return document.documentElement.scrollWidth") <= width  # the table scrolls inside
+        toggle.click()
+        assert not any(h.is_displayed() for h in hidden)
+    finally:
+        d.set_window_size(1500, 1000)

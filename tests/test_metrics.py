@@ -178,3 +178,99 @@ def test_pool_is_exact(gt):
     assert single.rpe_rot_deg.value == pytest.approx(a.rpe_rot_deg.value, rel=1e-12)
     with pytest.raises(ValueError, match="alignments"):
         vm.pool([a, vm.evaluate_trajectory(gt, perturb(gt, 8), "sim3")])
+
+
+# ------------------------------------------------------------------ rotation error and alignment conditioning
+def embedded_gt(sequence: str) -> np.ndarray:
+    """Ground-truth poses of a sequence from the embedded assets (no rendering)."""
+    import io
+
+    from viobench.data import embedded
+
+    return kitti_rows_to_poses(np.loadtxt(io.BytesIO(embedded.member(f"poses/{sequence}.txt")), ndmin=2))
+
+
+def rotation_drift(gt: np.ndarray, w: np.ndarray, walk_m: float = 0.0, seed: int = 0) -> np.ndarray:
+    """``R_est_k = R_gt_k exp(k w)``, positions plus a random walk of `walk_m` per frame, in a rotated world."""
+    k = np.arange(len(gt))[:, None]
+    est = gt.copy()
+    est[:, :3, :3] = gt[:, :3, :3] @ Rotation.from_rotvec(k * w).as_matrix()
+    est[:, :3, 3] += np.cumsum(np.random.default_rng(seed).normal(0, walk_m, (len(gt), 3)), axis=0)
+    world = make_pose(Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix(), np.array([3.0, -1.0, 7.0]))
+    return world @ est
+
+
+@pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)])  # travel (z), yaw, pitch
+def test_headline_rotation_error_measures_an_injected_drift_on_04(axis):
+    gt = embedded_gt("04")
+    w = np.deg2rad(0.01) * np.asarray(axis)
+    injected_rms = float(np.sqrt(np.mean(np.rad2deg(np.arange(len(gt)) * np.linalg.norm(w)) ** 2)))
+    headline, positional = [], []
+    for seed in range(4):
+        est = rotation_drift(gt, w, walk_m=0.01, seed=seed)
+        m = vm.evaluate_trajectory(gt, est, "se3")
+        assert m.ate_rot_origin_deg.value == pytest.approx(injected_rms, rel=0.10)
+        assert m.ate_rot_origin_deg.alignment == "origin" and m.ate_rot_origin_deg.unit == "deg"
+        assert m.ate_rot_origin_deg.value == pytest.approx(evo_value("ate", gt, est, "origin", "rotation"), rel=REL)
+        assert m.ate_rot_deg.value == pytest.approx(evo_value("ate", gt, est, "se3", "rotation"), rel=REL)
+        headline.append(m.ate_rot_origin_deg.value)
+        positional.append(m.ate_rot_deg.value)
+    # the positional alignment's figure follows the position noise (the roll about the line is fitted to it)
+    assert max(headline) / min(headline) < 1.01
+    assert max(positional) / min(positional) > 1.3, positional
+
+
+def test_headline_rotation_error_is_in_every_output(gt):
+    est = perturb(gt, 10)
+    m = vm.evaluate_trajectory(gt, est, "sim3")
+    assert m.values()["ate_rot_origin_deg"] == m.ate_rot_origin_deg.value
+    assert m.to_dict()["ate_rot_origin_deg"]["alignment"] == "origin" and m.units["ate_rot_origin_deg"] == "deg"
+    assert m.ate_rot_origin_deg.value == pytest.approx(vm.ate(gt, est, "origin", "rotation"), rel=1e-12)
+    rec = m.record()
+    assert rec["ate_rot_origin_deg"] == m.ate_rot_origin_deg.value and rec["detail"] == m.to_dict()
+    assert set(rec) >= set(m.values()) | {"units", "alignment_conditioning", "detail"}
+    p = vm.pool([m, vm.evaluate_trajectory(gt[:100], perturb(gt[:100], 11), "sim3")])
+    e = np.concatenate([vm.ate_errors(gt, align(gt, est, "origin")[0], "rotation"),
+                        vm.ate_errors(gt[:100], align(gt[:100], perturb(gt[:100], 11), "origin")[0], "rotation")])
+    assert p.ate_rot_origin_deg.value == pytest.approx(float(np.sqrt(np.mean(e ** 2))), rel=1e-12)
+    assert len(p.conditioning) == 2 and isinstance(p.record()["alignment_conditioning"], list)
+
+
+def test_alignment_conditioning_of_kitti_ground_truth():
+    from viobench.alignment import CONDITIONING_THRESHOLD, conditioning
+    from viobench.data import embedded
+
+    ratios = {}
+    for s in embedded.SEQUENCES:
+        x = embedded_gt(s)[:, :3, 3]
+        c = conditioning(x, "se3")
+        sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)  # independent: numpy's SVD of the centred matrix
+        np.testing.assert_allclose(c["singular_values_m"], sv, rtol=1e-12)
+        assert c["ratio"] == pytest.approx(sv[1] / sv[0], rel=1e-12) and c["threshold"] == CONDITIONING_THRESHOLD
+        ratios[s] = c["ratio"]
+        assert c["ill_conditioned"] == (s == "04"), (s, c)
+    assert ratios["04"] < CONDITIONING_THRESHOLD / 5 and min(r for s, r in ratios.items() if s != "04") > \
+        CONDITIONING_THRESHOLD * 4  # the threshold sits well inside the gap, not at its edge
+    gt04 = embedded_gt("04")
+    assert conditioning(gt04[:, :3, 3], "sim3")["ill_conditioned"]
+    assert not conditioning(gt04[:, :3, 3], "origin")["ill_conditioned"]   # not fitted on positions
+    assert not conditioning(gt04[:, :3, 3], "none")["ill_conditioned"]
+    c = conditioning(np.zeros((5, 3)), "se3")
+    assert c["ratio"] == 0.0 and c["ill_conditioned"]
+
+
+def test_score_records_the_conditioning():
+    from viobench import scoring
+
+    gt04, gt00 = embedded_gt("04"), embedded_gt("00")[:600]
+    for gt_, ill in ((gt04, True), (gt00, False)):
+        m = scoring.score(gt_, rotation_drift(gt_, np.array([0.0, 0.0, 1e-4]), 0.01), "se3", None)
+        c = m["alignment_conditioning"]
+        assert set(c) == {"alignment", "singular_values_m", "ratio", "threshold", "ill_conditioned"}
+        assert c["ill_conditioned"] is ill and scoring.ate_rot_ill_conditioned(m) is ill
+        assert len(c["singular_values_m"]) == 3 and c["alignment"] == "se3"
+        assert m["ate_rot_origin_deg"] is not None and m["units"]["ate_rot_origin_deg"] == "deg"
+    m = scoring.score(gt04, rotation_drift(gt04, np.zeros(3), 0.01), "origin", None)
+    assert not scoring.ate_rot_ill_conditioned(m) and m["ate_rot_origin_deg"] == m["ate_rot_deg"]
+    assert not scoring.ate_rot_ill_conditioned(scoring.unscored("se3", "no ground truth"))
+    assert not scoring.ate_rot_ill_conditioned(None)

@@ -87,6 +87,25 @@ def test_fig4_and_severity(tmp_path):
     assert severity_curves(cells, "stereo-vo") is None  # no severity levels stored
 
 
+def test_robustness_profile(tmp_path):
+    """The heatmap's cells are the relative degradation of the level's mean over the clean mean, in %."""
+    from viobench.plots import robustness_profile, save_figure
+    from viobench.tables import aggregate, records_frame
+
+    recs = grid_records() + [make_record("ukf-vio", c, s, 0, severity=lv) for c in ("blur", "imu_noise")
+                             for s in SEQUENCES for lv in (1, 2, 4, 5)]
+    cells = aggregate(records_frame(recs))
+    fig = robustness_profile(cells, "ukf-vio", "ate_trans_m")
+    check_written(save_figure(fig, tmp_path / "profile"))
+    c = cells[cells["model"] == "ukf-vio"]
+    clean = float(c[c["condition"] == "none"]["ate_trans_m"].mean())
+    blur5 = float(c[(c["corruption"] == "blur") & (c["severity"].astype(str) == "5")]["ate_trans_m"].mean())
+    texts = {t.get_text() for t in fig.axes[0].texts}
+    assert f"{(blur5 - clean) / clean * 100:.0f}" in texts
+    assert "clean ATE" in fig._suptitle.get_text() and f"{clean:.4g}" in fig._suptitle.get_text()
+    assert robustness_profile(cells, "stereo-vo") is None  # no severity levels stored
+
+
 def test_trajectories_and_error_over_distance(traj_store, tmp_path):
     from viobench.plots import error_over_distance, load_estimates, save_figure, trajectory_overlay
     from viobench.store import ResultStore
@@ -171,3 +190,37 @@ def test_labels():
     assert slug("fig4", "m/x y", "", "embedded-rendered, frames 0:60", "se3") == \
         "fig4_m-x-y_embedded-rendered--frames-0-60_se3"
     assert paper_level("blur") == 3 and paper_level("no-such-corruption") is None
+
+
+def test_ill_conditioned_ate_rot_is_marked_in_the_figures():
+    """fig4 hatches exactly the ATE-rot bars of sequence 04 (s2/s1 = 0.0019, se3); severity curves draw their
+    points hollow; both say why in the legend. Without ill-conditioned records nothing is marked."""
+    from viobench.plots import ILL_HATCH, fig4, severity_curves
+    from viobench.tables import aggregate, records_frame
+
+    recs = grid_records() + [make_record("ukf-vio", c, s, 0, severity=lv) for c in ("blur", "imu_noise")
+                             for s in SEQUENCES for lv in (1, 2, 4, 5)]
+    metrics = ["ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg"]
+    cells = aggregate(records_frame(recs), metrics)
+    fig = fig4(cells, "stereo-vo", metrics)
+    for ax, m in zip(fig.axes, metrics):
+        bars = [p for p in ax.patches if p.get_height() == p.get_height()]  # drawn bars (not NaN)
+        hatched = [p for p in bars if p.get_hatch() == ILL_HATCH]
+        if m == "ate_rot_deg":  # one bar per condition for 04 (blue, C0), none of 07 and 10
+            assert len(hatched) == 7 and all(p.get_facecolor() == bars[0].get_facecolor() for p in hatched)
+        else:
+            assert not hatched, m
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any(t.startswith("hatched: ATE-rot under an ill-conditioned alignment") for t in legend)
+    sev = severity_curves(cells, "ukf-vio", metrics)
+    hollow = [ln for ax in sev.axes for ln in ax.get_lines() if ln.get_markerfacecolor() == "white"
+              and ln.get_xydata().size]
+    assert hollow and all(ln.axes is sev.axes[1] for ln in hollow)
+    assert any("hollow:" in t.get_text() for t in sev.legends[0].get_texts())
+    for r in recs:
+        if r.metrics:
+            r.metrics["alignment_conditioning"]["ill_conditioned"] = False
+    plain = aggregate(records_frame(recs), metrics)
+    fig = fig4(plain, "stereo-vo", metrics)
+    assert not [p for ax in fig.axes for p in ax.patches if p.get_hatch()]
+    assert not any("hatched" in t.get_text() for t in fig.legends[0].get_texts())

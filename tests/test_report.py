@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import re
 import statistics
 
@@ -10,14 +11,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from viobench.results import METRIC_KEYS, ResultRecord
+from viobench.results import ResultRecord
+from viobench.scoring import METRIC_KEYS
 from viobench.store import ResultStore
+from viobench.tables import DAGGER, TABLE_METRICS
 
 MODELS = ("imu-only", "stereo-vo", "ukf-vio")
 CONDITIONS = ("none", "occlusion", "blur", "frame_omission", "imu_noise", "imu_dropout", "all")
 SEQUENCES = ("04", "07", "10")
 SEEDS = (0, 1)
-HEAD = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")
+HEAD = TABLE_METRICS  # ATE-trans, ATE-rot, ATE-rot origin, RPE-trans, RPE-rot
+NH = len(HEAD)
+RATIO = {"04": 0.0019356, "07": 0.837, "10": 0.2124}  # s2/s1 of the ground truth (04: nearly a line)
 FAILED = ("ukf-vio", "blur", "07", 1)  # the one failed run
 REASON = "filter diverged at frame 120 (covariance not positive definite)"
 
@@ -25,11 +30,19 @@ REASON = "filter diverged at frame 120 (covariance not positive definite)"
 def value(model, corruption, sequence, seed, metric, severity=None):
     """A known, distinct metric value for every run."""
     base = {"imu-only": 5.0, "stereo-vo": 1.0, "ukf-vio": 0.5}.get(model, 2.0)
-    scale = {"ate_trans_m": 1.0, "ate_rot_deg": 0.7, "rpe_trans_m": 0.01, "rpe_rot_deg": 0.003}.get(metric, 0.1)
+    scale = {"ate_trans_m": 1.0, "ate_rot_deg": 0.7, "ate_rot_origin_deg": 0.05, "rpe_trans_m": 0.01,
+             "rpe_rot_deg": 0.003}.get(metric, 0.1)
     c = CONDITIONS.index(corruption) if corruption in CONDITIONS else 3
     lv = 0 if severity in (None, "paper") else int(severity)
     q = SEQUENCES.index(sequence)
     return base * scale * ((1 + 0.1 * c + 0.07 * lv) * (1 + 0.2 * q) * (1 + 0.03 * seed) + 0.013 * c * q + 0.011 * seed)
+
+
+def conditioning(sequence: str, alignment: str) -> dict:
+    """A record's `alignment_conditioning` as `viobench.alignment.conditioning` writes it."""
+    r = RATIO.get(sequence, 0.5)
+    return {"alignment": alignment, "singular_values_m": [1000.0, 1000.0 * r, 1.0], "ratio": r, "threshold": 0.01,
+            "ill_conditioned": alignment in ("se3", "sim3") and r < 0.01}
 
 
 def make_record(model, corruption, sequence, seed, *, severity=None, dataset="embedded-rendered", alignment="se3",
@@ -39,7 +52,8 @@ def make_record(model, corruption, sequence, seed, *, severity=None, dataset="em
     if failed is None:
         vals = {k: value(model, corruption, sequence, seed, k, severity) for k in METRIC_KEYS}
         vals.update(metrics or {})
-        m = {**vals, "alignment": alignment, "averaging": "per sequence", "units": {}, "detail": {}}
+        m = {**vals, "alignment": alignment, "averaging": "per sequence", "units": {}, "detail": {},
+             "alignment_conditioning": conditioning(sequence, alignment)}
         status = {"state": "ok", "reason": None, "frame": None, "error_type": None}
     else:
         m = None
@@ -102,7 +116,7 @@ def md_table(text: str, title_part: str) -> tuple[list[str], dict[str, list[str]
 
 
 def parse_cell(text: str) -> tuple[float, float | None]:
-    parts = text.split("±")
+    parts = text.replace(DAGGER, "").split("±")
     return float(parts[0]), (float(parts[1]) if len(parts) > 1 else None)
 
 
@@ -130,7 +144,7 @@ def test_methods_table_numbers(report, store_out):
         cells = rows[model]
         for i, seq in enumerate([*SEQUENCES, "mean"]):
             for j, m in enumerate(HEAD):
-                mean, std = parse_cell(cells[4 * i + j])
+                mean, std = parse_cell(cells[NH * i + j])
                 em, es = seed_stats(model, "none", seq, m) if seq != "mean" else seq_mean_stats(model, "none", m)
                 assert close(mean, em) and close(std, es, rel=6e-3), (model, seq, m)
 
@@ -145,7 +159,7 @@ def test_degradation_tables_numbers_and_relative(report, store_out):
         for corr in CONDITIONS:
             for i, seq in enumerate([*SEQUENCES, "mean"]):
                 for j, m in enumerate(HEAD):
-                    cell = rows[corr][4 * i + j]
+                    cell = rows[corr][NH * i + j]
                     failed = (model, corr) == FAILED[:2] and seq in (FAILED[2], "mean")
                     if failed:
                         assert cell.startswith("failed") and "±" not in cell
@@ -156,7 +170,7 @@ def test_degradation_tables_numbers_and_relative(report, store_out):
                     if corr == "none":
                         continue
                     c0 = seed_stats(model, "none", seq, m)[0] if seq != "mean" else seq_mean_stats(model, "none", m)[0]
-                    r = rel[corr][4 * i + j]
+                    r = rel[corr][NH * i + j].replace(DAGGER, "").strip()
                     assert r.endswith("%")
                     assert float(r.rstrip(" %")) == pytest.approx(100 * (em - c0) / c0, abs=0.006)
 
@@ -165,12 +179,12 @@ def test_failed_cell_and_footnote(report, store_out):
     md = (store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.md").read_text()
     _, rows, sec = md_table(md, "Degradation of ukf-vio")
     blur = rows["blur"]
-    assert all(c.startswith("failed [1]") for c in blur[4:8])  # sequence 07, every metric
-    assert all(c.startswith("failed") for c in blur[12:16])  # the mean over sequences cannot be a number
+    assert all(c.startswith("failed [1]") for c in blur[NH:2 * NH])  # sequence 07, every metric
+    assert all(c.startswith("failed") for c in blur[3 * NH:4 * NH])  # the mean over sequences cannot be a number
     assert not blur[0].startswith("failed")  # sequence 04 is fine
     assert f"[1] ukf-vio, blur, sequence 07: seed 1: {REASON}" in sec
     _, rel, relsec = md_table(md, "relative degradation")
-    assert rel["blur"][4].startswith("failed") and REASON in relsec
+    assert rel["blur"][NH].startswith("failed") and REASON in relsec
     csv = pd.read_csv(store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.csv",
                       dtype={"sequence": str})
     row = csv[(csv["condition"] == "blur") & (csv["sequence"] == "07")].iloc[0]
@@ -242,7 +256,7 @@ def test_tex_is_well_formed(report, store_out):
         assert tex.count(r"\begin{table*}") == tex.count(r"\end{table*}")
         for line in tex.splitlines():
             if line.endswith(r"\\") and not line.startswith(r"\multirow") and "&" in line:
-                assert len(re.findall(r"(?<!\\)&", line)) == 4 * 4, (p, line)  # 3 sequences + mean, 4 metrics
+                assert len(re.findall(r"(?<!\\)&", line)) == 4 * NH, (p, line)  # 3 sequences + mean, NH metrics
     tex = (store_out / "report/tables/degradation_ukf-vio_embedded-rendered_se3.tex").read_text()
     assert "failed$^{1}$" in tex and r"imu\_dropout" in tex and r"$\pm$" in tex
 
@@ -282,7 +296,7 @@ def test_missing_cells_and_single_seed():
     tables, _ = build_tables(recs)
     deg = next(t for t in tables if t.name.startswith("degradation"))
     _, rows, _ = md_table(to_markdown(deg), "Degradation of m")
-    assert rows["blur"][8] == "-" and rows["blur"][12] == "-"  # not run, and so no mean
+    assert rows["blur"][2 * NH] == "-" and rows["blur"][3 * NH] == "-"  # not run, and so no mean
     assert "±" not in rows["none"][0] and close(float(rows["none"][0]), value("m", "none", "04", 0, "ate_trans_m"))
 
 
@@ -365,3 +379,56 @@ def test_unreadable_records_are_named_on_stderr_every_time(tmp_path, capsys):
         assert close(float(rows["m"][0]), value("m", "none", "04", 0, "ate_trans_m"))
         readme = (tmp_path / "report" / "README.md").read_text()
         assert str(bad["07"]) in readme and str(bad["10"]) in readme
+
+
+def test_ill_conditioned_ate_rot_carries_a_dagger():
+    """04 is nearly a line: its se3 ATE-rot (and every mean and relative figure it enters) is marked, nothing
+    else is; the note says why and gives the ratio; origin-aligned records are never marked."""
+    from viobench.tables import to_csv, to_tex
+
+    tables, _ = build_tables_of(grid_records())
+    deg = next(t for t in tables if t.name == "degradation_stereo-vo_embedded-rendered_se3")
+    md = to_md(deg)
+    header, rows, sec = md_table(md, "Degradation of stereo-vo")
+    rot = HEAD.index("ate_rot_deg")
+    for corr, cells in rows.items():
+        for i, col in enumerate(header[1:]):
+            marked = col.endswith(" ATE-rot (deg)") and col.split()[0] in ("04", "mean")
+            assert (DAGGER in cells[i]) == marked, (corr, col, cells[i])
+    assert f"{DAGGER} ATE-rot after se3 alignment is an alignment artefact" in sec
+    assert "04 (s2/s1 = 0.001936)" in sec and "below 0.01" in sec and "07 (" not in sec
+    _, rel, relsec = md_table(md, "relative degradation")
+    assert DAGGER in rel["blur"][rot] and DAGGER not in rel["blur"][NH + rot] and DAGGER in relsec
+    tex = to_tex(deg)
+    assert r"$^\dagger$" in tex and DAGGER not in tex
+    csv = pd.read_csv(io.StringIO(to_csv(deg)), dtype={"sequence": str})
+    flagged = csv.groupby("sequence")["ate_rot_deg_ill_conditioned"].all()
+    assert flagged.to_dict() == {"04": True, "07": False, "10": False, "mean": True}
+    for al in ("origin", "none"):
+        tables, _ = build_tables_of([make_record("m", "none", s, 0, alignment=al) for s in SEQUENCES])
+        assert DAGGER not in to_md(tables[0]) and tables[0].dagger_note is None
+
+
+def test_records_without_conditioning_are_not_marked():
+    """Records stored before the conditioning was recorded: no dagger, no error."""
+    recs = [make_record("m", "none", s, 0) for s in SEQUENCES]
+    for r in recs:
+        del r.metrics["alignment_conditioning"]
+        del r.metrics["ate_rot_origin_deg"]
+    tables, _ = build_tables_of(recs)
+    text = to_md(tables[0])
+    assert DAGGER not in text
+    _, rows, _ = md_table(text, "Methods")
+    assert rows["m"][HEAD.index("ate_rot_origin_deg")] == "-"
+
+
+def build_tables_of(records):
+    from viobench.report import build_tables
+
+    return build_tables(records)
+
+
+def to_md(table) -> str:
+    from viobench.tables import to_markdown
+
+    return to_markdown(table)

@@ -102,8 +102,8 @@ def test_kitti_and_tum_files_round_trip(tmp_path):
     write_kitti(tmp_path / "a.kitti.txt", P)
     lines = (tmp_path / "a.kitti.txt").read_text().splitlines()
     assert len(lines) == 7 and all(len(line.split()) == 12 for line in lines)
-    assert all(tok == f"{float(tok):.6e}" for tok in lines[0].split())  # %.6e
-    assert np.allclose(read_kitti(tmp_path / "a.kitti.txt", expected_rows=7), P, atol=1e-5)
+    assert all(tok == repr(float(tok)) for tok in lines[0].split())  # the shortest round-trip repr
+    assert np.array_equal(read_kitti(tmp_path / "a.kitti.txt", expected_rows=7)[:, :3], P[:, :3])  # exactly
     assert check_kitti(tmp_path / "a.kitti.txt", expected_rows=7) == []
     t = np.arange(7) * 0.1 + 3.0
     write_tum(tmp_path / "a.tum.txt", t, P)

@@ -51,6 +51,15 @@ def make_submission(tmp: Path, conditions=("none", "blur"), seqs=(SEQ,), m: dict
     return traj, mp
 
 
+def test_a_straight_line_submission_is_scored_not_refused(tmp_path):
+    traj, mp = make_submission(tmp_path, conditions=("none",))
+    rows = [f"1 0 0 0 0 1 0 0 0 0 1 {float(k)!r}" for k in range(N04)]  # 1 m a frame straight ahead
+    (traj / "none" / f"{SEQ}.txt").write_text("\n".join(rows) + "\n", encoding="utf-8")
+    (rec,) = submit("gt-oracle", traj, mp, tmp_path / "store")
+    assert rec.ok and rec.metrics["alignment"] == "origin"
+    assert rec.metrics["alignment_fallback"]["requested"] == "se3" and rec.metrics["ate_trans_m"] > 1.0
+
+
 def snapshot(folder: Path) -> dict[str, bytes]:
     if not folder.exists():
         return {}

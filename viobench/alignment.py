@@ -12,6 +12,13 @@ of the estimate's positions and rotations, following the conventions of evo (the
 
 Umeyama: S. Umeyama, "Least-squares estimation of transformation parameters between two point patterns",
 IEEE PAMI 13(4), 1991 (eqs. 34-43).
+
+Conditioning (`conditioning`): a fit on positions cannot see a rotation about the axis the positions lie
+along. On a near-straight trajectory (KITTI 04) the se3/sim3 rotation about the direction of travel is then
+picked by noise, and so is the ATE rotation error after it. The figure recorded for every alignment is the
+singular values s1 >= s2 >= s3 of the (N, 3) matrix of centred ground-truth positions and the ratio s2/s1;
+below `CONDITIONING_THRESHOLD` a positional alignment (se3, sim3) is ill-conditioned (docs/REPORTS.md gives
+the values of 00-10 the threshold was chosen from).
 """
 
 from __future__ import annotations
@@ -23,6 +30,10 @@ import numpy as np
 from viobench.geometry import invert
 
 ALIGNMENTS: tuple[str, ...] = ("se3", "sim3", "origin", "none")
+POSITIONAL: tuple[str, ...] = ("se3", "sim3")  # the alignments fitted on positions (Umeyama)
+# s2/s1 below this: the positions are too close to a line for a positional fit to fix the rotation about it.
+# KITTI 00-10 ground truth: 04 0.0019; every other sequence 0.050 (01) or more (docs/REPORTS.md).
+CONDITIONING_THRESHOLD = 0.01
 
 
 @dataclass(frozen=True)
@@ -108,3 +119,22 @@ def align(gt_poses: np.ndarray, est_poses: np.ndarray, method: str = "se3") -> t
     """The estimate aligned onto the reference, and the alignment used."""
     a = fit_alignment(gt_poses, est_poses, method)
     return (np.array(est_poses, dtype=float) if method == "none" else a.apply(est_poses)), a
+
+
+def conditioning(gt_positions: np.ndarray, method: str) -> dict:
+    """How well `method` is determined by ground-truth positions (N, 3): JSON-ready figures (module doc).
+
+    ``singular_values_m``: s1 >= s2 >= s3 of the centred (N, 3) position matrix (m; the RMS extent along each
+    principal axis is s_i / sqrt(N)); ``ratio``: s2 / s1 (0 when all positions coincide); ``threshold``;
+    ``ill_conditioned``: `method` is fitted on positions (se3, sim3) and ratio < threshold.
+    """
+    if method not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {method!r}; choose one of {', '.join(ALIGNMENTS)}")
+    x = np.asarray(gt_positions, dtype=float)
+    sv = np.zeros(3)
+    s = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    sv[: len(s)] = s
+    ratio = float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+    return {"alignment": method, "singular_values_m": [float(v) for v in sv], "ratio": ratio,
+            "threshold": CONDITIONING_THRESHOLD,
+            "ill_conditioned": bool(method in POSITIONAL and ratio < CONDITIONING_THRESHOLD)}

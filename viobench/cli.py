@@ -108,8 +108,8 @@ def _data_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report", "viobench.cli_leaderboard",
-                    "viobench.cli_train")
+PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report", "viobench.cli_score",
+                    "viobench.cli_leaderboard", "viobench.cli_train")
 
 
 def build_parser() -> argparse.ArgumentParser:

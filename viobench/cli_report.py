@@ -16,7 +16,8 @@ import warnings
 
 from viobench.cli_common import add_results_option
 
-PLOT_METRICS = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct", "r_rel_deg_per_100m")
+PLOT_METRICS = ("ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct",
+                "r_rel_deg_per_100m")
 
 
 def _list(text: str, choices: tuple[str, ...], what: str) -> list[str]:

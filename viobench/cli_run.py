@@ -123,6 +123,20 @@ def _run(args: argparse.Namespace) -> int:
 
     models, config = _csv(args.model), _config(args.config)
     limits = _limits(args)
+    if args.protocol:
+        from viobench.protocols import get_protocol
+
+        proto = get_protocol(args.protocol)
+        given = [f for f, v in (("--corruption", args.corruption), ("--severity", args.severity),
+                                ("--sequences", args.sequences), ("--seeds", args.seeds), ("--frames", args.frames))
+                 if v is not None]
+        if given or args.dataset != "embedded" or args.alignment != proto.alignment:
+            raise ValueError(f"--protocol {proto.name} fixes the grid (embedded dataset, {proto.alignment} "
+                             f"alignment); drop {', '.join(given) or '--dataset/--alignment'}")
+        grid = proto.grid_arguments()
+        args.corruption, args.sequences = ",".join(grid["corruptions"]), ",".join(grid["sequences"])
+        args.severity = ",".join("paper" if s is None else str(s) for s in grid["severities"])
+        args.seeds = ",".join(str(s) for s in grid["seeds"])
     problems = preflight(models, config)  # before any data is prepared: every cell of these models would fail
     if not problems:
         problems = check_grid(models, config, args.frames, args.dataset, args.root, args.raw_root,
@@ -226,13 +240,16 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run", help="run a model over the corruption x sequence x seed grid",
                               description=RUN_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="registered model name(s), comma-separated (viobench list models)")
-    p.add_argument("--corruption", default="none",
+    p.add_argument("--protocol", choices=["paper", "full"], default=None,
+                   help="a named grid of the leaderboard (viobench.protocols): paper = clean + the paper's 6 "
+                        "conditions at its setting, full = the same at severities 1-5; 04, 07, 10; seeds 0, 1, 2")
+    p.add_argument("--corruption", default=None,
                    help="comma-separated corruption strings, one cell each: none, blur, occlusion+imu_noise, "
                         "blur@5, all (every built-in at once), or 'every' (none, the 5 single ones, all) "
                         "(default: none)")
     p.add_argument("--severity", default=None, help="1..5 or 'paper', comma-separated (default: paper)")
     p.add_argument("--sequences", default=None, help="comma-separated (default: the test split 04,07,10)")
-    p.add_argument("--seeds", default="0", help="comma-separated corruption seeds (default: 0)")
+    p.add_argument("--seeds", default=None, help="comma-separated corruption seeds (default: 0)")
     p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
                    help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
     p.add_argument("--root", default=None, help="data root (kitti: required; embedded: the cache root)")

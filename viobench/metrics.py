@@ -6,6 +6,10 @@ Definitions (they match evo 1.x, the project's test oracle, to 1e-6 relative):
   or ``none``, fitted once on the positions and applied to the estimate before ATE and RPE;
 - ATE, per frame k: translation error ``||p_est_k - p_gt_k||`` (m) and rotation error, the angle of
   ``R_est_k^T R_gt_k`` (deg; evo's ``APE`` with ``rotation_angle_deg``); the statistic is the RMSE;
+- ``ate_rot_origin_deg``: the same rotation error after ``origin`` alignment (first poses coincide), whatever
+  the cell's alignment: the headline rotation error. A fit on positions (se3, sim3) leaves the rotation about
+  the direction of travel to noise on a near-straight trajectory, and ``ate_rot_deg`` then measures that
+  rotation; ``alignment_conditioning`` (:func:`viobench.alignment.conditioning`) says when;
 - RPE between consecutive frames i, j = i + 1 (evo's ``RPE`` with delta 1 frame, pairs from the reference):
   ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` with Q the reference and P the aligned estimate; translation error
   ``||t(E)||`` (m), rotation error the angle of ``R(E)`` (deg); RMSE. A rigid alignment cancels in RPE;
@@ -25,14 +29,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from viobench.alignment import ALIGNMENTS, align
+from viobench.alignment import ALIGNMENTS, align, conditioning
 from viobench.geometry import kitti_rows_to_poses, relative, rotation_angle
 from viobench.kitti_metrics import KittiResult, kitti_odometry, pool_kitti
 from viobench.uncertainty import UncertaintyResult, pool_uncertainty, uncertainty_metrics
 
 RELATIONS = ("translation", "rotation")
-UNITS = {"ate_trans_m": "m", "ate_rot_deg": "deg", "rpe_trans_m": "m", "rpe_rot_deg": "deg",
-         "t_rel_pct": "%", "r_rel_deg_per_100m": "deg/100m", "nees_mean": "1 (chi2, 6 dof)",
+UNITS = {"ate_trans_m": "m", "ate_rot_deg": "deg", "ate_rot_origin_deg": "deg", "rpe_trans_m": "m",
+         "rpe_rot_deg": "deg", "t_rel_pct": "%", "r_rel_deg_per_100m": "deg/100m", "nees_mean": "1 (chi2, 6 dof)",
          "coverage_1sigma": "fraction", "coverage_2sigma": "fraction"}
 
 
@@ -199,6 +203,7 @@ class TrajectoryMetrics:
     n_poses: int
     ate_trans_m: MetricResult
     ate_rot_deg: MetricResult
+    ate_rot_origin_deg: MetricResult
     rpe_trans_m: MetricResult
     rpe_rot_deg: MetricResult
     t_rel_pct: MetricResult
@@ -206,13 +211,15 @@ class TrajectoryMetrics:
     kitti: KittiResult
     uncertainty: UncertaintyResult | None = None
     alignment_detail: list[dict] = field(default_factory=list)
+    conditioning: list[dict] = field(default_factory=list)  # alignment.conditioning of each sequence
     units: dict[str, str] = field(default_factory=lambda: dict(UNITS))
 
     def values(self) -> dict[str, float | str | None]:
         """The flat numbers of a ResultRecord's ``metrics``: names as in DESIGN.md, plus ``alignment``."""
         out: dict[str, float | str | None] = {
             n: getattr(self, n).value for n in
-            ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct", "r_rel_deg_per_100m")}
+            ("ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg", "rpe_trans_m", "rpe_rot_deg", "t_rel_pct",
+             "r_rel_deg_per_100m")}
         u = self.uncertainty
         out["nees_mean"] = u.nees_mean if u else None
         out["coverage_1sigma"] = u.coverage_1sigma if u else None
@@ -223,6 +230,13 @@ class TrajectoryMetrics:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def record(self) -> dict:
+        """A ResultRecord's ``metrics``: :meth:`values`, ``units``, ``alignment_conditioning`` (one sequence's
+        dict, a list when pooled) and ``detail`` (:meth:`to_dict`)."""
+        cond = self.conditioning[0] if len(self.conditioning) == 1 else list(self.conditioning)
+        return {**self.values(), "units": dict(self.units), "alignment_conditioning": cond,
+                "detail": self.to_dict()}
 
 
 def _kitti_results(k: KittiResult) -> tuple[MetricResult, MetricResult]:
@@ -241,6 +255,7 @@ def evaluate_trajectory(gt_poses, est_poses, alignment: str = "se3", covariances
         raise ValueError(f"unknown alignment {alignment!r}; one of {ALIGNMENTS}")
     gt, est = _check_pair(gt_poses, est_poses)
     est_aligned, a = align(gt, est, alignment)
+    est_origin = est_aligned if alignment == "origin" else align(gt, est, "origin")[0]
     E = rpe_error_poses(gt, est_aligned)
     k = kitti_odometry(gt, est)
     t_rel, r_rel = _kitti_results(k)
@@ -248,11 +263,12 @@ def evaluate_trajectory(gt_poses, est_poses, alignment: str = "se3", covariances
         alignment=alignment, averaging="per sequence", n_poses=int(len(gt)),
         ate_trans_m=_error_result("ate_trans_m", ate_errors(gt, est_aligned, "translation"), alignment),
         ate_rot_deg=_error_result("ate_rot_deg", ate_errors(gt, est_aligned, "rotation"), alignment),
+        ate_rot_origin_deg=_error_result("ate_rot_origin_deg", ate_errors(gt, est_origin, "rotation"), "origin"),
         rpe_trans_m=_error_result("rpe_trans_m", np.linalg.norm(E[:, :3, 3], axis=1), alignment),
         rpe_rot_deg=_error_result("rpe_rot_deg", np.rad2deg(rotation_angle(E)), alignment),
         t_rel_pct=t_rel, r_rel_deg_per_100m=r_rel, kitti=k,
         uncertainty=None if covariances is None else uncertainty_metrics(gt, est, covariances),
-        alignment_detail=[a.describe()])
+        alignment_detail=[a.describe()], conditioning=[conditioning(gt[:, :3, 3], alignment)])
 
 
 def _pool_errors(parts: list[MetricResult]) -> MetricResult:
@@ -284,7 +300,8 @@ def pool(results: list[TrajectoryMetrics]) -> TrajectoryMetrics:
     return TrajectoryMetrics(
         alignment=results[0].alignment, averaging="pooled", n_poses=sum(r.n_poses for r in results),
         **{n: _pool_errors([getattr(r, n) for r in results])
-           for n in ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")},
+           for n in ("ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg", "rpe_trans_m", "rpe_rot_deg")},
         t_rel_pct=t_rel, r_rel_deg_per_100m=r_rel, kitti=k,
         uncertainty=pool_uncertainty(unc) if all(u is not None for u in unc) else None,
-        alignment_detail=[d for r in results for d in r.alignment_detail])
+        alignment_detail=[d for r in results for d in r.alignment_detail],
+        conditioning=[c for r in results for c in r.conditioning])

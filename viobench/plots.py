@@ -2,9 +2,11 @@
 
     fig4(cells, model, metrics)                    the paper's Fig. 4: grouped bars of each metric per
                                                    degradation (x) and sequence (bars), std over seeds as
-                                                   error bars, failed cells marked "failed"
+                                                   error bars, failed cells marked "failed", ATE-rot under
+                                                   an ill-conditioned alignment hatched
     severity_curves(cells, model, metrics)         metric (mean over sequences) vs severity 1..5, one line per
-                                                   corruption, the clean run dashed; None without severities
+                                                   corruption, the clean run dashed, points of an
+                                                   ill-conditioned ATE-rot hollow; None without severities
     trajectory_overlay(gt, estimates)              top view (x-z) of ground truth and one line per condition
     error_over_distance(gt, estimates)             ATE translation error per frame vs distance travelled
     load_estimates(df, out, model, sequence)       ground truth and the aligned estimates of one model/sequence
@@ -16,7 +18,6 @@
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import textwrap
@@ -29,9 +30,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from viobench.labels import paper_level, slug
-from viobench.tables import CLEAN, HEADLINE, METRIC_LABELS, PAPER_NAMES, aggregate, order_conditions, records_frame
+from viobench.scoring import ground_truth  # noqa: F401  (re-exported: the report's ground truth)
+from viobench.tables import (CLEAN, CONDITIONED, HEADLINE, METRIC_LABELS, PAPER_NAMES, aggregate, order_conditions,
+                             records_frame)
 
 GT_STYLE = {"color": "black", "lw": 2.6, "label": "ground truth", "zorder": 1, "alpha": 0.8}
+ILL_HATCH = "////"
+ILL_LABEL = "ATE-rot under an ill-conditioned alignment (near-straight ground truth): an alignment artefact"
 MAX_ASPECT = 4.0  # a top view longer than this ratio is drawn not to scale (e.g. sequence 04, a straight road)
 
 
@@ -65,6 +70,11 @@ def save_figure(fig: Figure, stem: str | Path, formats: Iterable[str] = ("png", 
     return paths
 
 
+def _ill(cell: Any, metric: str) -> bool:
+    """Whether an aggregated cell's `metric` is an artefact of an ill-conditioned alignment."""
+    return metric in CONDITIONED and cell is not None and not cell.failed and bool(cell.ill_conditioned)
+
+
 def _grid(n: int) -> tuple[int, int]:
     return (1, n) if n <= 3 else (2, math.ceil(n / 2))
 
@@ -84,6 +94,7 @@ def fig4(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE, tit
     width = 0.8 / max(len(seqs), 1)
     x = np.arange(len(conds))
     idx = {(r.condition, r.sequence): r for r in c.itertuples(index=False)}
+    hatched = False
     for ax, m in zip(axes, metrics):
         top = 0.0
         for j, s in enumerate(seqs):
@@ -92,8 +103,12 @@ def fig4(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE, tit
             h = [getattr(v, m) if v is not None and not v.failed else np.nan for v in vals]
             e = [getattr(v, f"{m}_std") if v is not None and not v.failed else np.nan for v in vals]
             e = np.nan_to_num(np.asarray(e, float))
-            ax.bar(xs, h, width, yerr=e if e.any() else None, capsize=2, label=f"seq {s}", color=f"C{j}",
-                   edgecolor="black", linewidth=0.4)
+            bars = ax.bar(xs, h, width, yerr=e if e.any() else None, capsize=2, label=f"seq {s}", color=f"C{j}",
+                          edgecolor="black", linewidth=0.4)
+            for bar, v in zip(bars.patches, vals):
+                if _ill(v, m):
+                    bar.set_hatch(ILL_HATCH)
+                    hatched = True
             top = max(top, np.nanmax(np.asarray(h, float) + e, initial=0.0))
             for xi, v in zip(xs, vals):
                 if v is not None and v.failed:
@@ -105,17 +120,21 @@ def fig4(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE, tit
         ax.grid(axis="y", alpha=0.3)
     for ax in axes[len(metrics):]:
         ax.set_visible(False)
-    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=len(seqs), fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if hatched:
+        from matplotlib.patches import Patch
+
+        handles.append(Patch(facecolor="white", edgecolor="black", hatch=ILL_HATCH))
+        labels.append("hatched: " + ILL_LABEL)
+    fig.legend(handles, labels, loc="outside lower center", ncols=len(seqs) + hatched, fontsize=8)
     fig.suptitle(title or f"{model}: errors per degradation and sequence", fontsize=11)
     return fig
 
 
 # ------------------------------------------------------------------ severity
-def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE,
-                    title: str | None = None) -> Figure | None:
-    """Metric (mean over the sequences where every level ran) vs severity, per corruption; None if no levels.
-    A run at the paper's setting (severity None / "paper") counts as the corruption's paper level."""
-    metrics = list(metrics)
+def _levels(cells: pd.DataFrame, model: str) -> tuple[pd.DataFrame, list[str], pd.DataFrame] | None:
+    """A model's runs at numbered levels (the paper's setting counted as its level), on the sequences that every
+    (corruption, level) ran, and its clean runs there (empty unless every one of them is ok); None: no levels."""
     c = cells[cells["model"] == model]
     lv = c[c["severity"].astype(str).str.isdigit()].copy()
     if lv.empty:
@@ -128,15 +147,65 @@ def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HE
     have = set(zip(lv["corruption"], lv["level"]))
     paper = paper[[(x, lv_) not in have for x, lv_ in zip(paper["corruption"], paper["level"])]]
     lv = pd.concat([lv, paper.astype({"level": int})], ignore_index=True)
-    nr, nc = _grid(len(metrics))
-    fig = _figure(4.6 * nc + 0.4, 3.4 * nr + 0.6)
-    axes = np.atleast_1d(fig.subplots(nr, nc)).ravel()
     seq_sets = [set(gs["sequence"]) for _, gs in lv.groupby(["corruption", "level"])]
     common = sorted(set.intersection(*seq_sets))
     lv = lv[lv["sequence"].isin(common)]
     clean = c[(c["condition"] == CLEAN) & ~c["failed"] & c["sequence"].isin(common)]
     if len(set(clean["sequence"])) != len(common):
         clean = clean.iloc[0:0]
+    return lv, common, clean
+
+
+def robustness_profile(cells: pd.DataFrame, model: str, metric: str = "ate_trans_m",
+                       title: str | None = None) -> Figure | None:
+    """Heatmap corruption x severity 1-5 of the relative degradation (E - E_clean) / E_clean in %, means over
+    the sequences where every level ran; the clean value in the title. None without levels or clean runs."""
+    levels = _levels(cells, model)
+    if levels is None or levels[2].empty or not np.isfinite(levels[2][metric]).any():
+        return None
+    lv, common, clean = levels
+    e0 = float(clean[metric].mean())
+    corrs = order_conditions(lv["corruption"])
+    grid = np.full((len(corrs), 5), np.nan)
+    failed = np.zeros_like(grid, dtype=bool)
+    for i, corr in enumerate(corrs):
+        for level, gl in lv[lv["corruption"] == corr].groupby("level"):
+            if 1 <= int(level) <= 5:
+                failed[i, int(level) - 1] = bool(gl["failed"].any())
+                if not failed[i, int(level) - 1] and e0 > 0:
+                    grid[i, int(level) - 1] = (float(gl[metric].mean()) - e0) / e0 * 100.0
+    fig = _figure(6.4, 0.55 * len(corrs) + 1.8)
+    ax = fig.subplots()
+    finite = grid[np.isfinite(grid)]
+    vmax = max(1.0, float(np.nanpercentile(np.abs(finite), 95))) if finite.size else 1.0
+    im = ax.imshow(grid, cmap="RdBu_r", vmin=-vmax, vmax=vmax, aspect="auto")
+    for i in range(len(corrs)):
+        for j in range(5):
+            text = "failed" if failed[i, j] else ("" if np.isnan(grid[i, j]) else
+                                                  ("> 1000" if grid[i, j] > 1000 else f"{grid[i, j]:.0f}"))
+            ax.text(j, i, text, ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(5), [str(k) for k in range(1, 6)])
+    ax.set_yticks(range(len(corrs)), [condition_name(c) for c in corrs])
+    ax.set_xlabel("severity level")
+    fig.colorbar(im, ax=ax, label=f"{METRIC_LABELS.get(metric, metric)}: change vs clean (%)")
+    fig.suptitle((title or f"{model}: robustness profile") + f"\nclean {METRIC_LABELS.get(metric, metric)} "
+                 f"{e0:.4g}, mean over sequences {', '.join(common)}", fontsize=10)
+    return fig
+
+
+def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HEADLINE,
+                    title: str | None = None) -> Figure | None:
+    """Metric (mean over the sequences where every level ran) vs severity, per corruption; None if no levels.
+    A run at the paper's setting (severity None / "paper") counts as the corruption's paper level."""
+    metrics = list(metrics)
+    levels = _levels(cells, model)
+    if levels is None:
+        return None
+    lv, common, clean = levels
+    nr, nc = _grid(len(metrics))
+    fig = _figure(4.6 * nc + 0.4, 3.4 * nr + 0.6)
+    axes = np.atleast_1d(fig.subplots(nr, nc)).ravel()
+    hollow = False
     for ax, m in zip(axes, metrics):
         for j, corr in enumerate(order_conditions(lv["corruption"])):
             g = lv[lv["corruption"] == corr]
@@ -147,10 +216,14 @@ def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HE
                     ax.annotate("failed", (level, 0), xycoords=("data", "axes fraction"), color=f"C{j}",
                                 fontsize=7, rotation=90, va="bottom", ha="center")
                     continue
-                pts.append((level, float(gl[m].mean())))
+                pts.append((level, float(gl[m].mean()), any(_ill(r, m) for r in gl.itertuples(index=False))))
             if pts:
-                xs, ys = zip(*pts)
+                xs, ys, ill = zip(*pts)
                 ax.plot(xs, ys, "o-", color=f"C{j}", label=condition_name(corr))
+                if any(ill):
+                    hollow = True
+                    ax.plot([x for x, i in zip(xs, ill) if i], [y for y, i in zip(ys, ill) if i], "o",
+                            color=f"C{j}", mfc="white", zorder=3)
         if not clean.empty and np.isfinite(clean[m]).any():
             ax.axhline(float(clean[m].mean()), color="gray", ls="--", lw=1, label="clean")
         ax.set_xticks(range(1, 6))
@@ -159,7 +232,13 @@ def severity_curves(cells: pd.DataFrame, model: str, metrics: Iterable[str] = HE
         ax.grid(alpha=0.3)
     for ax in axes[len(metrics):]:
         ax.set_visible(False)
-    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if hollow:
+        from matplotlib.lines import Line2D
+
+        handles.append(Line2D([], [], ls="none", marker="o", mfc="white", color="gray"))
+        labels.append(textwrap.fill("hollow: " + ILL_LABEL, 30))
+    fig.legend(handles, labels, loc="outside right upper", fontsize=8)
     fig.suptitle((title or f"{model}: error vs severity") + f"\nmean over sequences {', '.join(common)}",
                  fontsize=11)
     return fig
@@ -216,29 +295,6 @@ def error_over_distance(gt: np.ndarray, estimates: dict[str, np.ndarray], title:
     _legend(ax, notes)
     ax.set_title(textwrap.fill(title, 70), fontsize=10)
     return fig
-
-
-def ground_truth(root: str | None, dataset: str, sequence: str) -> np.ndarray:
-    """Ground-truth poses of a record's dataset: `<root>/poses/<seq>.txt`; with no root (the embedded dataset's
-    cache), the cache's copy, else the shipped assets (the poses the renderer used). ValueError if none."""
-    from viobench.data import cache, embedded
-    from viobench.data.odometry import read_poses
-    from viobench.geometry import kitti_rows_to_poses
-
-    if root is None and dataset == "embedded-rendered":
-        p = Path(cache.default_root()) / "poses" / f"{sequence}.txt"
-        if p.is_file():
-            return read_poses(p)
-        data = embedded.member(f"poses/{sequence}.txt")
-        if data is None:
-            raise ValueError(f"no ground truth for embedded sequence {sequence}")
-        return kitti_rows_to_poses(np.loadtxt(io.BytesIO(data), ndmin=2))
-    if root is None:
-        raise ValueError(f"the {dataset} record of sequence {sequence} names no data root")
-    try:
-        return read_poses(Path(root) / "poses" / f"{sequence}.txt")
-    except (OSError, ValueError) as e:
-        raise ValueError(f"no ground truth for sequence {sequence} under {root}: {e}") from e
 
 
 def load_estimates(df: pd.DataFrame, out: str | Path, model: str, sequence: str,
@@ -313,6 +369,10 @@ def report_plots(records: list[Any], out: str | Path, plot_dir: str | Path, metr
             fig = severity_curves(cells, m, metrics, f"{m}: error vs severity ({where})")
             if fig is not None:
                 written += save_figure(fig, plot_dir / slug("severity", m, ds, al))
+            fig = robustness_profile(cells, m, metrics[0] if metrics else "ate_trans_m",
+                                     f"{m}: robustness profile ({where})")
+            if fig is not None:
+                written += save_figure(fig, plot_dir / slug("profile", m, ds, al))
             for s in sorted(set(gm["sequence"])):
                 try:
                     gt, est, notes = load_estimates(g, out, m, s)

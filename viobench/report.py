@@ -7,7 +7,7 @@ Tables (see `viobench.tables` for the cell rules), one of each per dataset sourc
 mixing two sources or two alignments in one table:
 
 - methods (paper Table 1): rows = models on the clean run (corruption "none"), columns = sequence x
-  {ATE-trans, ATE-rot, RPE-trans, RPE-rot}, plus the mean over sequences;
+  {ATE-trans, ATE-rot, ATE-rot origin, RPE-trans, RPE-rot} (`TABLE_METRICS`), plus the mean over sequences;
 - degradation (Table 2): for one model (`model`, default every model), rows = the conditions stored at
   the paper's severity (clean first, then the paper's order), the same columns, and a companion table of
   the relative degradation versus the same model's clean run;
@@ -18,6 +18,9 @@ mixing two sources or two alignments in one table:
 `write_report` builds everything in a temporary folder beside `<out>/report/` and swaps it in with renames,
 so a reader never sees half a report: `<out>/report/tables/*.md|csv|tex`, `<out>/report/plots/*.png|svg`,
 `<out>/report/README.md` (every table, as `viobench report` prints it).
+
+An ATE-rot cell (and its relative degradation) whose alignment was ill-conditioned on any of its runs
+(`viobench.scoring.ate_rot_ill_conditioned`) carries a dagger, explained in the table's dagger note.
 """
 
 from __future__ import annotations
@@ -31,10 +34,11 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
+from viobench.alignment import CONDITIONING_THRESHOLD
 from viobench.labels import paper_level, slug
-from viobench.tables import (CLEAN, HEADLINE, MEAN, METRIC_LABELS, Cell, Table, aggregate, fmt_mean_std, fmt_rel,
-                             order_conditions, records_frame, seed_means_over_sequences, to_csv, to_markdown,
-                             to_tex)
+from viobench.tables import (CLEAN, CONDITIONED, HEADLINE, MEAN, METRIC_LABELS, TABLE_METRICS, Cell, Table,
+                             aggregate, fmt_mean_std, fmt_num, fmt_rel, order_conditions, records_frame,
+                             seed_means_over_sequences, to_csv, to_markdown, to_tex)
 
 ABLATION = ("proposed-standard-fusion", "proposed-adaptive-fusion", "proposed-uncertainty-loss",
             "proposed-vision-only", "proposed")
@@ -47,7 +51,8 @@ def _caption(dataset: str, alignment: str, seeds: list[int], sequences: list[str
                  else f"seed {seeds[0]}" if seeds else "no seed recorded")
     return [f"Measured on {dataset} (dataset source; tables of other sources are separate).",
             f"ATE and RPE (consecutive frames): RMSE per sequence after {alignment} alignment of the estimate "
-            f"onto ground truth; translation in m, rotation in deg.",
+            f"onto ground truth; translation in m, rotation in deg; 'ATE-rot origin': the rotation error after "
+            f"origin alignment (first poses coincide) instead.",
             f"Cells: {seeds_txt}; '{MEAN}': mean over sequences {', '.join(sequences)}; "
             "'failed': a run of the cell failed (see the notes); '-': not run."]
 
@@ -67,6 +72,20 @@ class _Builder:
     def sequences(self, rows: list[tuple[str, str, str]]) -> list[str]:
         have = {s for (_, m, c) in rows for (m2, c2, s) in self._index if (m2, c2) == (m, c)}
         return sorted(have)
+
+    def _dagger(self, t: Table, metric: str, cells: list, alignment: str) -> bool:
+        """Whether `metric` of these cells is an alignment artefact; sets the table's dagger note if so."""
+        ill = [c for c in cells if c is not None and not c.failed and c.ill_conditioned]
+        if metric not in CONDITIONED or not ill:
+            return False
+        seqs = {c.sequence: c.conditioning_ratio for c in self.cells.itertuples(index=False) if c.ill_conditioned}
+        where = ", ".join(f"{q} (s2/s1 = {fmt_num(r)})" for q, r in sorted(seqs.items()))
+        t.dagger_note = (f"ATE-rot after {alignment} alignment is an alignment artefact here: the ground-truth "
+                         f"positions of sequence {where} lie nearly on a line (s2/s1 below "
+                         f"{CONDITIONING_THRESHOLD:g}), so the alignment's rotation about the direction of travel "
+                         "is fitted to noise and ATE-rot measures that rotation. ATE-rot origin is the rotation "
+                         "error (docs/REPORTS.md).")
+        return True
 
     def _fail_note(self, t: Table, c) -> int:
         return t.note(f"{c.model}, {c.condition}, sequence {c.sequence}: " + "; ".join(c.reasons))
@@ -135,7 +154,9 @@ class _Builder:
                     elif v["state"] == "missing":
                         cells.append(Cell("-"))
                     else:
-                        cells.append(Cell(fmt_mean_std(mean, std)))
+                        cells.append(Cell(fmt_mean_std(mean, std), dagger=self._dagger(t, m, cs, alignment)))
+                    if m in CONDITIONED:
+                        rec[f"{m}_ill_conditioned"] = v["state"] == "ok" and cells[-1].dagger
                     if relative and cond != CLEAN:
                         cv = clean[g]
                         if "failed" in (v["state"], cv["state"]):
@@ -148,7 +169,7 @@ class _Builder:
                         else:
                             c0 = cv[m][0]
                             r = (mean - c0) / c0 if c0 else np.nan
-                            rcells.append(Cell(fmt_rel(r)))
+                            rcells.append(Cell(fmt_rel(r), dagger=self._dagger(rel, m, cs + cv["cells"], alignment)))
                         rec[f"rel_{m}"] = r
                     elif relative:
                         rec[f"rel_{m}"] = 0.0 if v["state"] == "ok" else np.nan
@@ -184,7 +205,7 @@ def _groups(df: pd.DataFrame):
 
 
 def build_tables(records: Iterable[Any], model: str | None = None,
-                 metrics: Iterable[str] = HEADLINE) -> tuple[list[Table], list[str]]:
+                 metrics: Iterable[str] = TABLE_METRICS) -> tuple[list[Table], list[str]]:
     """The methods, degradation and ablation tables of `records` (one per dataset source and alignment), and
     messages (e.g. that no ablation variant is stored yet)."""
     df = records_frame(records)

@@ -29,6 +29,7 @@ which the grid's driver writes before the record (`write_artifacts`).
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -228,6 +229,9 @@ def make_host(entry, cell: Cell, slots: int, example_obs, *, isolation: str = "p
         return InProcessHost(entry, cell.model_config, slots, model_factory)
     if isolation != "process":
         raise ValueError(f"unknown isolation {isolation!r}; one of {', '.join(ISOLATIONS)}")
+    if os.name != "posix":
+        raise ValueError("model worker processes need a POSIX system (Linux, macOS); run with --isolation none "
+                         "(no isolation, no limits)")
     return ProcessHost(entry, cell.model_config, slots, example_obs, limits, model_factory)
 
 

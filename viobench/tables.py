@@ -9,7 +9,9 @@
 
 A cell is "failed" when any of its seeds failed (the reasons go to a numbered footnote); it never shows a
 number then. A cell with no record shows "-" (not run). Relative degradation is
-``(corrupted - clean) / clean`` of the seed means, per sequence and for the mean over sequences.
+``(corrupted - clean) / clean`` of the seed means, per sequence and for the mean over sequences. An ATE-rot
+value under an ill-conditioned positional alignment (`metrics["alignment_conditioning"]`, see
+`viobench.alignment.conditioning`) carries a dagger and the table a note saying why.
 """
 
 from __future__ import annotations
@@ -22,8 +24,13 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
-HEADLINE = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")
+HEADLINE = ("ate_trans_m", "ate_rot_deg", "rpe_trans_m", "rpe_rot_deg")  # the paper's four (and its figures)
+# the report's tables: the paper's four, and beside ATE-rot the rotation error after origin alignment
+TABLE_METRICS = ("ate_trans_m", "ate_rot_deg", "ate_rot_origin_deg", "rpe_trans_m", "rpe_rot_deg")
+CONDITIONED = ("ate_rot_deg",)  # the metrics an ill-conditioned positional alignment makes an artefact
+DAGGER = "\u2020"
 METRIC_LABELS = {"ate_trans_m": "ATE-trans (m)", "ate_rot_deg": "ATE-rot (deg)",
+                 "ate_rot_origin_deg": "ATE-rot origin (deg)",
                  "rpe_trans_m": "RPE-trans (m)", "rpe_rot_deg": "RPE-rot (deg)",
                  "t_rel_pct": "t_rel (%)", "r_rel_deg_per_100m": "r_rel (deg/100m)"}
 CLEAN = "none"
@@ -59,8 +66,9 @@ def dataset_label(record: Any) -> str:
 
 
 def records_frame(records: Iterable[Any]) -> pd.DataFrame:
-    """One row per ResultRecord: grid coordinates, dataset source, alignment, status, metrics and files."""
-    from viobench.results import METRIC_KEYS
+    """One row per ResultRecord: grid coordinates, dataset source, alignment, status, metrics, files, and the
+    alignment's conditioning (`conditioning_ratio` s2/s1, NaN when not recorded; `ill_conditioned`)."""
+    from viobench.scoring import METRIC_KEYS, ate_rot_ill_conditioned
 
     rows = []
     for r in records:
@@ -78,10 +86,14 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
         for k in METRIC_KEYS:
             v = r.metric(k) if r.ok else None
             row[k] = np.nan if v is None else float(v)
+        cond = r.metric("alignment_conditioning") if r.ok else None
+        row["conditioning_ratio"] = float(cond["ratio"]) if isinstance(cond, dict) else np.nan
+        row["ill_conditioned"] = r.ok and ate_rot_ill_conditioned(r.metrics)
         rows.append(row)
     cols = ["dataset", "source", "alignment", "model", "corruption", "severity", "condition", "sequence", "seed",
             "status",
-            "reason", "cell_id", "root", "frame_start", "n_frames", "kitti_file", "tum_file", *METRIC_KEYS]
+            "reason", "cell_id", "root", "frame_start", "n_frames", "kitti_file", "tum_file", *METRIC_KEYS,
+            "conditioning_ratio", "ill_conditioned"]
     return pd.DataFrame(rows, columns=cols)
 
 
@@ -97,7 +109,8 @@ def order_conditions(conditions: Iterable[str]) -> list[str]:
 
 def aggregate(df: pd.DataFrame, metrics: Iterable[str] = HEADLINE) -> pd.DataFrame:
     """One row per cell: `<metric>` (mean over ok seeds), `<metric>_std` (ddof=1; NaN with one seed), `n_seeds`,
-    `n_failed`, `seeds`, `reasons` (a list of 'seed s: reason'), `failed` (any seed failed)."""
+    `n_failed`, `seeds`, `reasons` (a list of 'seed s: reason'), `failed` (any seed failed), `ill_conditioned`
+    (any ok seed's alignment was) and `conditioning_ratio` (the smallest)."""
     metrics = list(metrics)
     out = []
     for key, g in df.groupby(list(CELL_KEYS), sort=False, dropna=False):
@@ -113,9 +126,11 @@ def aggregate(df: pd.DataFrame, metrics: Iterable[str] = HEADLINE) -> pd.DataFra
         row["seeds"] = sorted(int(s) for s in g["seed"].dropna())
         row["reasons"] = [f"seed {s}: {r}" for s, r in zip(bad["seed"], bad["reason"])]
         row["failed"] = bool(len(bad))
+        row["ill_conditioned"] = bool(ok["ill_conditioned"].any())
+        row["conditioning_ratio"] = float(ok["conditioning_ratio"].min()) if len(ok) else np.nan
         out.append(row)
     cols = [*CELL_KEYS, *[c for m in metrics for c in (m, f"{m}_std")], "n_seeds", "n_failed", "seeds",
-            "reasons", "failed"]
+            "reasons", "failed", "ill_conditioned", "conditioning_ratio"]
     return pd.DataFrame(out, columns=cols)
 
 
@@ -162,6 +177,7 @@ def fmt_rel(rel: float | None) -> str:
 class Cell:
     text: str                      # "-", "failed" or the formatted number(s)
     notes: list[int] = field(default_factory=list)  # footnote numbers (failed cells)
+    dagger: bool = False           # an alignment artefact: see the table's `dagger_note`
 
     @property
     def failed(self) -> bool:
@@ -182,6 +198,7 @@ class Table:
     notes: list[str] = field(default_factory=list)
     data: pd.DataFrame = field(default_factory=pd.DataFrame)  # the tidy numbers, for CSV
     extra: list["Table"] = field(default_factory=list)        # companion tables written in the same files
+    dagger_note: str | None = None  # what a dagger on a cell means (ill-conditioned alignment)
 
     def note(self, text: str) -> int:
         """The footnote number of `text` (added once)."""
@@ -202,11 +219,14 @@ def to_markdown(t: Table) -> str:
     out.append("| " + " | ".join(_md_escape(h) for h in head) + " |")
     out.append("|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|")
     for label, cells in t.rows:
-        texts = [c.text + ("".join(f" [{n}]" for n in c.notes)) for c in cells]
+        texts = [c.text + (f" {DAGGER}" if c.dagger else "") + ("".join(f" [{n}]" for n in c.notes))
+                 for c in cells]
         out.append("| " + " | ".join(_md_escape(x) for x in [label, *texts]) + " |")
-    if t.notes:
+    if t.notes or t.dagger_note:
         out.append("")
         out += [f"[{i}] {_md_escape(n)}  " for i, n in enumerate(t.notes, 1)]
+        if t.dagger_note:
+            out.append(f"{DAGGER} {_md_escape(t.dagger_note)}  ")
     text = "\n".join(out) + "\n"
     for e in t.extra:
         text += "\n" + to_markdown(e)
@@ -235,12 +255,14 @@ def to_tex(t: Table) -> str:
                  + r" \\ \cline{2-" + str(1 + n * len(t.groups)) + "}")
     lines.append(" & " + " & ".join(tex_escape(s) for _ in t.groups for s in t.subcols) + r" \\ \hline")
     for label, cells in t.rows:
-        texts = [tex_escape(c.text) + ("$^{" + ",".join(map(str, c.notes)) + "}$" if c.notes else "")
-                 for c in cells]
+        texts = [tex_escape(c.text) + (r"$^\dagger$" if c.dagger else "")
+                 + ("$^{" + ",".join(map(str, c.notes)) + "}$" if c.notes else "") for c in cells]
         lines.append(" & ".join([tex_escape(label), *texts]) + r" \\")
     lines += [r"\hline", r"\end{tabular}%", "}"]
     for i, note in enumerate(t.notes, 1):
         lines.append(r"\par{\footnotesize $^{" + str(i) + "}$ " + tex_escape(note) + "}")
+    if t.dagger_note:
+        lines.append(r"\par{\footnotesize $^\dagger$ " + tex_escape(t.dagger_note) + "}")
     lines.append(r"\end{table*}")
     text = "\n".join(lines) + "\n"
     for e in t.extra:

@@ -5,8 +5,13 @@ Writers format in memory and write atomically (a temporary name beside the targe
     kitti_text(poses) -> str            write_kitti(path, poses)
     tum_text(times, poses) -> str       write_tum(path, times, poses)
 
-KITTI rows are the row-major 3x4 [R|t] of each 4x4 pose, `%.6e` (the devkit's convention). TUM rows are
-the time `%.6f` then translation and the unit quaternion (x, y, z, w; scipy's order, w >= 0) `%.9e`.
+KITTI rows are the row-major 3x4 [R|t] of each 4x4 pose; TUM rows are the time, the translation and the
+unit quaternion (x, y, z, w; scipy's order, w >= 0). Every number is written as Python's `repr(float)`: the
+shortest decimal that reads back as the same float64, so a file holds exactly the poses that were scored
+and `viobench score` reproduces the stored metrics from it. (`%.6e`, the KITTI ground truth's style, keeps 7
+significant digits and moved a rescored ATE by 4e-6 relative; `%.9e` keeps 10, still short of the 17 a
+float64 can need; `%.17g` also round-trips but writes noise digits.) Any reader of `%e`/`%g` numbers,
+the KITTI devkit's `fscanf("%lf")` included, reads these.
 
 Readers raise `viobench.data.DataError` naming the file, the 1-based line and what was expected:
 
@@ -46,10 +51,14 @@ def _as_poses(poses) -> np.ndarray:
     return P
 
 
+def _row(values) -> str:
+    """One text row: each float64 as its shortest round-trip repr."""
+    return " ".join(map(repr, np.asarray(values, dtype=np.float64).tolist())) + "\n"
+
+
 def kitti_text(poses) -> str:
-    """KITTI pose-file text: one row of 12 `%.6e` floats per pose."""
-    rows = poses_to_kitti_rows(_as_poses(poses))
-    return "".join(" ".join(f"{v:.6e}" for v in row) + "\n" for row in rows)
+    """KITTI pose-file text: one row of 12 floats (shortest round-trip repr) per pose."""
+    return "".join(_row(row) for row in poses_to_kitti_rows(_as_poses(poses)))
 
 
 def tum_text(times, poses) -> str:
@@ -62,11 +71,7 @@ def tum_text(times, poses) -> str:
         return ""
     q = Rotation.from_matrix(P[:, :3, :3]).as_quat()  # x, y, z, w
     q[q[:, 3] < 0] *= -1.0
-    out = []
-    for k in range(len(P)):
-        vals = " ".join(f"{v:.9e}" for v in (*P[k, :3, 3], *q[k]))
-        out.append(f"{t[k]:.6f} {vals}\n")
-    return "".join(out)
+    return "".join(_row(row) for row in np.column_stack([t, P[:, :3, 3], q]))
 
 
 def write_atomic_text(path: str | Path, text: str) -> Path:

@@ -1,0 +1,143 @@
+"""The figures of a board's rows: which cells each needs, how it is reduced and estimated, and the columns.
+
+    Figures(grid, reference_cells)        .condition, .mean_corrupted, .degradation, .mce, .rank_units
+    columns(grid, reference_model) -> [Column]
+
+A figure of a row uses the seeds the row has on every sequence for every condition it needs (`ModelCells.
+seeds_with`); a failed cell among them makes it "failed", no such seed makes it "-". mCE (and relative mCE)
+further needs the reference model's cells on the same units, all ok; the relative mCE leaves out the
+corruptions under which the reference's error does not grow (its denominator would be <= 0), per metric.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from viobench.tables import fmt_num
+
+from viobench.leaderboard.stats import Estimate, bootstrap, ce_estimate, fmt_pct, mean_estimate
+from viobench.leaderboard.units import Grid, ModelCells
+from viobench.leaderboard.values import MISSING, Column, Value, estimated, failed
+
+
+def _label(cond: str) -> str:
+    from viobench.plots import condition_name
+
+    return condition_name(cond)
+
+
+class Figures:
+    """The estimators of one board: which conditions a figure needs and how it reduces a unit table."""
+
+    def __init__(self, grid: Grid, ref: ModelCells | None):
+        self.grid, self.ref = grid, ref
+        self.groups = list(grid.corruptions.values())                 # condition indices per corruption
+        self.cols = [i for g in self.groups for i in g]               # every corrupted condition, grouped
+        pos, self.pos = 0, []
+        for g in self.groups:                                         # each group's columns within `cols`
+            self.pos.append(list(range(pos, pos + len(g))))
+            pos += len(g)
+        if ref is not None and not self._ref_seeds(self.cols):   # no seed with every corrupted run ok
+            self.ref = None
+        self.keep: dict[str, list[bool]] = {m: self._degrades(m) for m in ("ate_trans_m", "t_rel_pct")}
+
+    def value(self, mc: ModelCells, conds: list[int], metric: str,
+              estimate: Callable[[np.ndarray], Estimate | None], fmt: Callable[[float], str] = fmt_num) -> Value:
+        seeds = mc.seeds_with(conds)
+        if not seeds:
+            return Value(MISSING)
+        if mc.any_failed(conds, seeds):
+            return failed()
+        return estimated(estimate(mc.table(metric, conds, seeds)), fmt)
+
+    def corr_means(self, x: np.ndarray) -> np.ndarray:
+        """(..., len(cols)) -> (..., n_corruptions): the mean over each corruption's severities."""
+        return np.stack([x[..., p].mean(axis=-1) for p in self.pos], axis=-1)
+
+    def condition(self, mc: ModelCells, conds: list[int], metric: str = "ate_trans_m") -> Value:
+        return self.value(mc, conds, metric, lambda x: mean_estimate(x.mean(axis=1)))
+
+    def mean_corrupted(self, mc: ModelCells) -> Value:
+        return self.value(mc, self.cols, "ate_trans_m", lambda x: mean_estimate(self.corr_means(x).mean(axis=1)))
+
+    def degradation(self, mc: ModelCells, worst: bool) -> Value:
+        clean = self.grid.clean
+
+        def est(x: np.ndarray) -> Estimate | None:
+            def stat(idx: np.ndarray) -> np.ndarray:
+                e = x[idx].mean(axis=1)                       # (k, 1 + len(cols)): unit means
+                c = e[:, :1]
+                rel = np.where(c > 0, (self.corr_means(e[:, 1:]) - c) / np.where(c > 0, c, 1.0), np.nan)
+                return rel.max(axis=1) if worst else rel.mean(axis=1)
+            return bootstrap(stat, len(x))
+
+        return self.value(mc, [clean, *self.cols], "ate_trans_m", est, fmt_pct)
+
+    def _ref_seeds(self, conds: list[int]) -> list[int]:
+        r = self.ref
+        return [] if r is None else [j for j in r.seeds_with(conds) if not r.any_failed(conds, [j])]
+
+    def _degrades(self, metric: str) -> list[bool]:
+        """Per corruption: does the reference's error grow under it (the relative CE's denominator > 0)?"""
+        conds = [self.grid.clean, *self.cols] if self.grid.clean is not None else []
+        seeds = self._ref_seeds(conds)
+        if not seeds or not self.cols:
+            return [False] * len(self.groups)
+        e = self.ref.table(metric, conds, seeds).mean(axis=0)
+        return [bool(e[1:][p].sum() - len(p) * e[0] > 0) for p in self.pos]
+
+    def mce(self, mc: ModelCells, metric: str, relative: bool) -> Value:
+        if self.ref is None or not self.cols or (relative and self.grid.clean is None):
+            return Value(MISSING)
+        conds = [self.grid.clean, *self.cols] if relative else list(self.cols)
+        seeds = mc.seeds_with(conds)
+        if seeds and mc.any_failed(conds, seeds):
+            return failed()
+        seeds = [j for j in seeds if j in self._ref_seeds(conds)]
+        if not seeds:
+            return Value(MISSING)
+        x, y = mc.table(metric, conds, seeds), self.ref.table(metric, conds, seeds)
+        if relative:
+            e = ce_estimate(x[:, 1:], y[:, 1:], self.pos, x[:, 0], y[:, 0], self.keep[metric])
+        else:
+            e = ce_estimate(x, y, self.pos)
+        return estimated(e, fmt_pct)
+
+    def rank_units(self, mc: ModelCells) -> np.ndarray:
+        """Per (sequence, seed) unit of a complete row: the ranking statistic (mean ATE-trans over corruptions,
+        or the clean ATE-trans where the grid has no corruption)."""
+        seeds = list(range(len(self.grid.seeds)))
+        if self.cols:
+            return self.corr_means(mc.table("ate_trans_m", self.cols, seeds)).mean(axis=1)
+        return mc.table("ate_trans_m", [self.grid.clean], seeds)[:, 0]
+
+
+def columns(grid: Grid, ref: str | None) -> list[Column]:
+    sev = {c: len(g) for c, g in grid.corruptions.items()}
+    vs = f" vs {ref}" if ref else ""
+    cols = [Column("rank", "Rank", help="only rows with every cell; '=k': not significantly different from the row "
+                                        "above"),
+            Column("model", "Model", "text"),
+            Column("cells", "Cells", help=f"cells of the board's grid the model has, of {grid.cells_per_model}"),
+            Column("clean_ate", "Clean ATE-trans (m)", help="ATE-trans, condition none"),
+            Column("clean_rpe", "Clean RPE-trans (m)", help="RPE-trans, condition none")]
+    cols += [Column(f"ate:{c}", f"{_label(c)} ATE-trans (m)",
+                    help=f"ATE-trans under {c}" + (f", mean over its {n} severities" if n > 1 else ""))
+             for c, n in sev.items()]
+    cols += [Column("mean_corrupted", "Mean over corruptions ATE-trans (m)", help="the ranking figure"),
+             Column("p_above", "p vs above", help="two-sided Wilcoxon signed-rank test against the ranked row above, "
+                                                   "on the per-(sequence, seed) differences of the ranking figure"),
+             Column("rel_mean", "Rel. degradation mean (%)", help="mean of (E_c - E_clean) / E_clean"),
+             Column("rel_worst", "Rel. degradation worst (%)", help="max of (E_c - E_clean) / E_clean"),
+             Column("mce", f"mCE ATE-trans{vs} (%)", help="mean over corruptions of sum_s E / sum_s E(reference)"),
+             Column("rmce", f"Rel. mCE ATE-trans{vs} (%)",
+                    help="mean over corruptions of sum_s (E - E_clean) / sum_s (E - E_clean)(reference)"),
+             Column("mce_t_rel", f"mCE t_rel{vs} (%)", help="mCE on KITTI t_rel"),
+             Column("rmce_t_rel", f"Rel. mCE t_rel{vs} (%)", help="relative mCE on KITTI t_rel"),
+             Column("t_rel", "KITTI t_rel (%)", help="clean run"),
+             Column("r_rel", "KITTI r_rel (deg/100m)", help="clean run"),
+             Column("ms", "ms/frame", help="mean over the model's runs (no interval)"),
+             Column("params", "Parameters")]
+    return cols
