@@ -1,5 +1,5 @@
 """Write docs/images/leaderboard.png: the leaderboard built from leaderboard/entries/, in headless Chromium at
-1366 x 900, default view, so that the picture is the published entries and cannot go stale unnoticed.
+1366 x 1300, default view, so that the picture is the published entries and cannot go stale unnoticed.
 
 Run from the repository root: `python scripts/leaderboard_screenshot.py [--out docs/images/leaderboard.png]`.
 Needs selenium and Debian's chromium and chromium-driver (`/usr/bin/chromedriver`; Selenium Manager is never
@@ -20,7 +20,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "images" / "leaderboard.png"))
     ap.add_argument("--width", type=int, default=1366)
-    ap.add_argument("--height", type=int, default=900)
+    ap.add_argument("--height", type=int, default=1300)
     args = ap.parse_args()
 
     from selenium import webdriver

@@ -176,14 +176,17 @@ def robustness_profile(cells: pd.DataFrame, model: str, metric: str = "ate_trans
                     grid[i, int(level) - 1] = (float(gl[metric].mean()) - e0) / e0 * 100.0
     fig = _figure(6.4, 0.55 * len(corrs) + 1.8)
     ax = fig.subplots()
-    finite = grid[np.isfinite(grid)]
-    vmax = max(1.0, float(np.nanpercentile(np.abs(finite), 95))) if finite.size else 1.0
-    im = ax.imshow(grid, cmap="RdBu_r", vmin=-vmax, vmax=vmax, aspect="auto")
+    from matplotlib.colors import SymLogNorm
+
+    # a symmetric log scale: 10 % and 1000 % both readable; beyond +-1000 % the colour saturates
+    im = ax.imshow(np.clip(grid, -1000.0, 1000.0), cmap="RdBu_r", aspect="auto",
+                   norm=SymLogNorm(linthresh=10.0, vmin=-1000.0, vmax=1000.0))
     for i in range(len(corrs)):
         for j in range(5):
             text = "failed" if failed[i, j] else ("" if np.isnan(grid[i, j]) else
                                                   ("> 1000" if grid[i, j] > 1000 else f"{grid[i, j]:.0f}"))
-            ax.text(j, i, text, ha="center", va="center", fontsize=8)
+            dark = np.isfinite(grid[i, j]) and abs(grid[i, j]) > 150
+            ax.text(j, i, text, ha="center", va="center", fontsize=8, color="white" if dark else "black")
     ax.set_xticks(range(5), [str(k) for k in range(1, 6)])
     ax.set_yticks(range(len(corrs)), [condition_name(c) for c in corrs])
     ax.set_xlabel("severity level")
