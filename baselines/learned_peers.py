@@ -43,7 +43,7 @@ from torch import nn
 from viobench.baselines.proposed_config import IMU_MEAN, IMU_STD, ProposedConfig
 from viobench.baselines.proposed_model import MultiscaleCNN
 
-__all__ = ["PEER_MODELS", "DeepVONet", "PeerConfig", "PeerVio", "SelectFusionNet", "build_peer", "peer_loss"]
+__all__ = ["PEER_MODELS", "DeepVONet", "PeerConfig", "SelectFusionNet", "build_peer", "peer_loss"]
 
 KINDS = ("deepvo", "selectfusion")
 MASKS = ("none", "soft", "hard")

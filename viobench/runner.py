@@ -317,7 +317,6 @@ def finish_cell(run: CellRun, out: str | Path | None = None, *, plot: bool = Fal
 
             P = np.asarray(seq.poses, dtype=np.float64)[frames]
             gt = invert(P[0]) @ P
-        shown, label = est_poses, "estimate (unaligned)"
         if rec.ok:
             t0 = time.perf_counter()
             if gt is None:
@@ -329,17 +328,12 @@ def finish_cell(run: CellRun, out: str | Path | None = None, *, plot: bool = Fal
                     rec.metrics = scoring.score(gt, est_poses, cell.alignment, covs if have_cov else None)
                     if not have_cov and np.isfinite(covs[1:]).any():
                         rec.metrics["note"] = "covariances given for some frames only: uncertainty not scored"
-                    from viobench.alignment import align
-
-                    used = rec.metrics["alignment"]
-                    shown, _ = align(gt, est_poses, used)
-                    label = f"estimate ({used}-aligned)"
                 except Exception as e:
                     rec.metrics = None
                     rec.status = scoring.scoring_failure(e)
             timing["score_s"] = time.perf_counter() - t0
         if plot:
-            _plot(run, gt, shown, label)
+            _plot(run, gt, est_poses)
     if env is not None:
         try:
             env.close()
@@ -351,11 +345,19 @@ def finish_cell(run: CellRun, out: str | Path | None = None, *, plot: bool = Fal
     return rec
 
 
-def _plot(run: CellRun, gt, shown, label: str) -> None:
+def _plot(run: CellRun, gt, est_poses) -> None:
+    """The cell's trajectory plot: the estimate aligned as it was scored (unaligned when it was not)."""
     from viobench.cell_plot import trajectory_png
 
     cell, rec = run.cell, run.rec
     try:
+        shown, label = est_poses, "estimate (unaligned)"
+        if rec.ok and gt is not None and rec.metrics and rec.metrics.get("ate_trans_m") is not None:
+            from viobench.alignment import align
+
+            used = rec.metrics["alignment"]
+            shown, _ = align(gt, est_poses, used)
+            label = f"estimate ({used}-aligned)"
         title = f"{cell.label()}{'' if rec.ok else ' FAILED'}"
         if rec.ok and rec.metrics and rec.metrics.get("ate_trans_m") is not None:
             title += f"\nATE {rec.metrics['ate_trans_m']:.2f} m ({rec.metrics['alignment']})"

@@ -62,9 +62,6 @@ class Limits:
         phys = physical_memory_mb()
         return None if phys is None else 0.8 * phys
 
-    def describe(self) -> dict[str, Any]:
-        return {"time_s": self.time_s, "step_time_s": self.step_time_s, "memory_mb": self.memory()}
-
 
 class WorkerFailure(Exception):
     """The worker process broke a limit or died; `text` reads before ' at frame k'."""
