@@ -5,6 +5,10 @@ Classical:
 - `imu-only`:  strapdown IMU integration (velocity from the first stereo pair);
 - `ukf-vio`:   loosely coupled UKF: IMU propagation, stereo-VO relative-pose update (`viobench.ukf`).
 
+Real systems (the extra `viobench[orbslam3]`):
+- `orbslam3-stereo`, `orbslam3-stereo-inertial`: ORB-SLAM3 through pyorbslam3, online poses
+  (`viobench.baselines.orbslam3`, settings from the sequence in `orbslam3_settings`, vocabulary `orb_vocab`).
+
 Learned (need trained weights: `viobench train --model M`; torch loads only when one is built):
 - `proposed` and its ablation variants `proposed-standard-fusion`, `proposed-adaptive-fusion`,
   `proposed-uncertainty-loss`, `proposed-vision-only` (`viobench.baselines.proposed`);
@@ -13,6 +17,7 @@ Learned (need trained weights: `viobench train --model M`; torch loads only when
 
 from viobench.baselines import (  # noqa: F401  (register the models)
     imu_only,
+    orbslam3,
     proposed,
     stereo_vo,
     ukf_vio,

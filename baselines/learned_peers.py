@@ -32,7 +32,6 @@ notion of an omitted frame: an omitted image reaches the network as the env give
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 

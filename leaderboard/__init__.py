@@ -9,11 +9,12 @@ Modules (flat):
 - `build`     the boards (one per protocol, and per dataset group for other records): rows, ranks, runs table
 - `units`     a board's grid and each model's cells on it as (sequence, seed, condition) arrays
 - `rowfigures` the figures of a row (which cells each needs), mCE and relative mCE, the columns
-- `stats`     bootstrap intervals over (sequence, seed) units, ImageNet-C's mCE, the paired test, formats
+- `stats`     cluster-bootstrap intervals over (sequence, seed) units, ImageNet-C's mCE, the paired test, formats
 - `values`    a table cell (number, interval, "failed", missing) and a column
 - `captions`  a board's caption: protocol, grid, and how figures, intervals, ranks and mCE are defined
 - `markdown`  LEADERBOARD.md (every text from records escaped)
 - `figures`   per-corruption bars and the paper's Fig. 4 (`viobench.plots.fig4`) as PNG bytes
+- `profiles`  each model's robustness profile per board (`viobench.plots.robustness_profile`), `profiles/*.png`
 - `html`      the self-contained, sortable index.html
 - `reference` the paper's reported figures (`reference/table*.csv`), shown apart and never ranked
 - `site`      `write_leaderboard(sources, out)`: every file

@@ -16,8 +16,8 @@ its records hold. Rows are models, measured and submitted alike (a submitted row
 - mCE and relative mCE (ImageNet-C) against the reference model, on ATE-trans and on KITTI t_rel;
 - KITTI t_rel and r_rel (clean); ms/frame (mean over the model's runs) and the parameter count.
 
-Every figure is the mean over (sequence, seed) units with its 95 % percentile-bootstrap interval
-(`leaderboard.stats`), over the seeds the row has on every sequence for every condition the figure needs
+Every figure is the mean over (sequence, seed) units with its 95 % percentile-bootstrap interval (a cluster
+bootstrap over the sequences, `leaderboard.stats`), over the seeds the row has on every sequence for every condition the figure needs
 ("-" where there is none); a failed cell among them makes it "failed" (the reasons are listed under the
 board). Only rows with every cell of the grid are ranked, by the mean ATE-trans over corruptions; a row not
 significantly different from the ranked row above (two-sided Wilcoxon signed-rank test on the per-unit
@@ -275,7 +275,8 @@ def build_boards(records: Iterable[Any], reference_model: str | None = DEFAULT_R
 RUN_COLUMNS = [Column("model", "Model", "text"), Column("provenance", "Provenance", "text"),
                Column("condition", "Condition", "text"), Column("sequence", "Sequence", "text"),
                Column("seed", "Seed"), Column("status", "Status", "text")] + \
-              [Column(m, METRIC_LABELS[m]) for m in METRICS] + [Column("ms_per_frame", "ms/frame")]
+              [Column(m, METRIC_LABELS[m]) for m in METRICS] + \
+              [Column("tracked_ok", "Tracked OK %"), Column("maps", "Maps"), Column("ms_per_frame", "ms/frame")]
 
 
 def run_rows(board: Board) -> list[dict[str, Value]]:
@@ -291,6 +292,9 @@ def run_rows(board: Board) -> list[dict[str, Value]]:
             row[m] = failed() if r.status != "ok" else num(getattr(r, m))
         if r.ill_conditioned and row["ate_rot_deg"].state == OK:
             row["ate_rot_deg"].text += f" {DAGGER}"
+        # what a model reported of its tracking (`diagnostics`; the ORB-SLAM3 models), next to the errors
+        row["tracked_ok"] = num(r.tracked_ok_fraction * 100, lambda v: f"{v:.1f}")
+        row["maps"] = num(r.maps, lambda v: f"{v:g}")
         ms = r.ms_per_frame
         row["ms_per_frame"] = num(ms, lambda v: f"{v:.2f}") if ms is not None else Value(MISSING)
         out.append(row)

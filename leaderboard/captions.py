@@ -9,8 +9,8 @@ from typing import Any
 
 from viobench.leaderboard.stats import ALPHA, LEVEL, OUT_OF_RANGE, RESAMPLES, SEED
 
-INTERVAL = (f"{100 * LEVEL:.0f} % percentile-bootstrap interval ({RESAMPLES} resamples of the (sequence, seed) "
-            f"units, numpy.random.default_rng({SEED}))")
+INTERVAL = (f"{100 * LEVEL:.0f} % percentile-bootstrap interval ({RESAMPLES} cluster resamples: the sequences drawn "
+            f"with replacement, and within each drawn sequence its seeds; numpy.random.default_rng({SEED}))")
 TEST = f"two-sided Wilcoxon signed-rank test on the per-(sequence, seed) differences, level {ALPHA}"
 
 

@@ -1,8 +1,11 @@
 """The leaderboard as one self-contained static HTML file (inline CSS and vanilla JS, PNGs as data: URLs).
 
-    to_html(boards, reference, figures) -> str
+    to_html(boards, reference, figures, ..., profiles=None) -> str
 
-It opens from disk, needs no server and loads nothing. Every board table is sortable: a header is a button;
+It opens from disk, needs no server and loads nothing. The one thing it links to is each model's robustness
+profile, `profiles/<model>_<protocol>.png` next to it (`leaderboard.site` writes them): a small "profile"
+link under the model's name in its row of each board (a line of its own, so the compact view keeps its
+width). Every board table is sortable: a header is a button;
 clicking sorts by that column (numbers numerically, "failed" after every number, "-" last in both
 directions) and sets `aria-sort` on the header. Every numeric cell carries its full-precision value in
 `data-sort` (what the tests read back), and a figure's 95 % interval follows it in a `span.ci` (its bounds in
@@ -48,6 +51,7 @@ table.compact .x { display: none; }
 button.columns { font: inherit; margin: 0.4rem 0 0; padding: 0.15rem 0.6rem; cursor: pointer; }
 span.ci { display: block; color: var(--muted); font-size: 0.85em; }
 tr.unranked th, tr.unranked td { color: var(--muted); }
+a.profile { display: block; font-size: 0.8em; font-weight: normal; color: #0969da; }
 .badge { display: inline-block; font-size: 0.75em; padding: 0 0.35em; border-radius: 0.3em; margin-left: 0.3em;
          background: #ffe08a; color: #4d3800; }
 figure { margin: 1rem 0; } figure img { max-width: 100%; height: auto; border: 1px solid var(--line); }
@@ -151,7 +155,17 @@ def _img(title: str, png: bytes) -> str:
             f"<figcaption>{escape(title)}</figcaption></figure>")
 
 
-def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) -> str:
+def _profile_link(model: str, link: tuple[str, str] | None) -> str:
+    if not link:
+        return ""
+    rel, title = link
+    return (f'<a class="profile" href="{escape(rel)}" title="{escape(title)} (PNG)" '
+            f'aria-label="robustness profile of {escape(model)} (PNG)">profile</a>')
+
+
+def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None,
+               profiles: dict[str, tuple[str, str]] | None = None) -> str:
+    """One board's section; `profiles`: model -> (relative path of its profile PNG, title), linked in its row."""
     out = [f'<section class="board" id="board-{escape(b.slug)}" data-dataset="{escape(b.dataset)}" '
            f'data-alignment="{escape(b.alignment)}" data-protocol="{escape(b.protocol.name if b.protocol else "")}">',
            f"<h2>{escape(b.title)}</h2>"]
@@ -172,8 +186,9 @@ def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) ->
             if c.key == "model":
                 badge = '<span class="badge">submitted</span>' if r.provenance == "submitted" else ""
                 info = f' title="{escape(r.info)}"' if r.info else ""
+                link = _profile_link(r.model, (profiles or {}).get(r.model))
                 cells.append(f'<th scope="row" class="text" data-key="model" data-sort="{escape(r.model)}"{info}>'
-                             f"{escape(r.model)}{badge}</th>")
+                             f"{escape(r.model)}{badge}{link}</th>")
             else:
                 cells.append(_cell(c, r.values.get(c.key), compact))
         cls = r.provenance + ("" if r.rank is not None else " unranked")
@@ -185,6 +200,11 @@ def board_html(b: Board, figures: dict[str, tuple[str, bytes]] | None = None) ->
         out.append('<p class="caption">Highlighted rows are submitted: trajectories from their authors, scored by '
                    "viobench with the same metrics (" + escape("; ".join(
                        r.model + (f" - {r.info}" if r.info else "") for r in subs)) + ").</p>")
+    if profiles:
+        out.append('<p class="caption">profile: the model\'s robustness profile on this board, a heatmap of the '
+                   "relative degradation of ATE-trans, (E - E_clean) / E_clean in %, per corruption and severity "
+                   "(the mean over sequences of the mean over seeds; the paper's setting is level 3), as a PNG "
+                   "beside this page (profiles/).</p>")
     if b.notes:
         out.append("<h3>Notes (failed runs and other remarks)</h3><ul>"
                    + "".join(f"<li>{escape(n)}</li>" for n in b.notes) + "</ul>")
@@ -227,8 +247,9 @@ def reference_html(tables: list[RefTable]) -> str:
 
 
 def to_html(boards: list[Board], reference: list[RefTable], figures: dict[str, dict[str, tuple[str, bytes]]] | None = None,
-            sources: list[str] | None = None, problems: list[str] | None = None, generated: str = "") -> str:
-    figures = figures or {}
+            sources: list[str] | None = None, problems: list[str] | None = None, generated: str = "",
+            profiles: dict[str, dict[str, tuple[str, str]]] | None = None) -> str:
+    figures, profiles = figures or {}, profiles or {}
     nav = "".join(f'<li><a href="#board-{escape(b.slug)}">{escape(b.title)}</a> ({len(b.rows)} models, '
                   f"{sum(r.rank is not None for r in b.rows)} ranked)</li>" for b in boards)
     nav += "<li><a href=\"#reference\">The paper's reported figures (not re-run)</a></li>"
@@ -242,7 +263,7 @@ def to_html(boards: list[Board], reference: list[RefTable], figures: dict[str, d
             f"<nav><ul>{nav}</ul></nav>"]
     if not boards:
         body.append("<p>No records.</p>")
-    body += [board_html(b, figures.get(b.slug)) for b in boards]
+    body += [board_html(b, figures.get(b.slug), profiles.get(b.slug)) for b in boards]
     if problems:
         body.append("<h2>Skipped invalid record files</h2><ul>" + "".join(f"<li>{escape(p)}</li>" for p in problems)
                     + "</ul>")

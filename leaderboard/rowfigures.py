@@ -33,6 +33,7 @@ class Figures:
 
     def __init__(self, grid: Grid, ref: ModelCells | None):
         self.grid, self.ref = grid, ref
+        self.clusters = len(grid.sequences)   # a unit table is sequence-major: the bootstrap's clusters
         self.groups = list(grid.corruptions.values())                 # condition indices per corruption
         self.cols = [i for g in self.groups for i in g]               # every corrupted condition, grouped
         pos, self.pos = 0, []
@@ -57,10 +58,11 @@ class Figures:
         return np.stack([x[..., p].mean(axis=-1) for p in self.pos], axis=-1)
 
     def condition(self, mc: ModelCells, conds: list[int], metric: str = "ate_trans_m") -> Value:
-        return self.value(mc, conds, metric, lambda x: mean_estimate(x.mean(axis=1)))
+        return self.value(mc, conds, metric, lambda x: mean_estimate(x.mean(axis=1), self.clusters))
 
     def mean_corrupted(self, mc: ModelCells) -> Value:
-        return self.value(mc, self.cols, "ate_trans_m", lambda x: mean_estimate(self.corr_means(x).mean(axis=1)))
+        return self.value(mc, self.cols, "ate_trans_m",
+                          lambda x: mean_estimate(self.corr_means(x).mean(axis=1), self.clusters))
 
     def degradation(self, mc: ModelCells, worst: bool) -> Value:
         clean = self.grid.clean
@@ -71,7 +73,7 @@ class Figures:
                 c = e[:, :1]
                 rel = np.where(c > 0, (self.corr_means(e[:, 1:]) - c) / np.where(c > 0, c, 1.0), np.nan)
                 return rel.max(axis=1) if worst else rel.mean(axis=1)
-            return bootstrap(stat, len(x))
+            return bootstrap(stat, len(x), self.clusters)
 
         return self.value(mc, [clean, *self.cols], "ate_trans_m", est, fmt_pct)
 
@@ -100,9 +102,9 @@ class Figures:
             return Value(MISSING)
         x, y = mc.table(metric, conds, seeds), self.ref.table(metric, conds, seeds)
         if relative:
-            e = ce_estimate(x[:, 1:], y[:, 1:], self.pos, x[:, 0], y[:, 0], self.keep[metric])
+            e = ce_estimate(x[:, 1:], y[:, 1:], self.pos, x[:, 0], y[:, 0], self.keep[metric], self.clusters)
         else:
-            e = ce_estimate(x, y, self.pos)
+            e = ce_estimate(x, y, self.pos, clusters=self.clusters)
         return estimated(e, fmt_pct)
 
     def rank_units(self, mc: ModelCells) -> np.ndarray:

@@ -3,8 +3,10 @@
     write_leaderboard(sources=None, out="leaderboard_out", reference_model="stereo-vo", plots=True) -> Site
 
 Writes `<out>/LEADERBOARD.md` (Markdown; its images in `<out>/images/`), `<out>/index.html` (one
-self-contained file: the same tables and the same figures inline) — each file to a temporary name, then
-renamed. A record file that does not read, parse or validate never stops the build: it is named in
+self-contained file: the same tables and the same figures inline) and, with the plots, each model's
+robustness profile on each board as `<out>/profiles/<model>_<protocol>.png` (`leaderboard.profiles`), which
+both files link from the model's row (the only files index.html refers to) — each file to a temporary name,
+then renamed. A record file that does not read, parse or validate never stops the build: it is named in
 `Site.problems` (and in both files, under "Skipped invalid record files"), and the other records are shown.
 """
 
@@ -34,6 +36,7 @@ class Site:
     images: list[Path] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     n_records: int = 0
+    profiles: list[Path] = field(default_factory=list)   # <out>/profiles/*.png, linked from the rows
 
 
 def _write(path: Path, data: bytes) -> None:
@@ -50,7 +53,8 @@ def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Pa
     reference = load_reference()
     figures: dict[str, dict[str, tuple[str, bytes]]] = {}
     md_images: dict[str, dict[str, str]] = {}
-    written = []
+    links: dict[str, dict[str, tuple[str, str]]] = {}   # board slug -> model -> (relative path, title)
+    written, profiles = [], []
     if plots:
         from viobench.leaderboard.figures import board_figures, safe_name
 
@@ -63,15 +67,25 @@ def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Pa
                 _write(out / rel, png)
                 written.append(out / rel)
                 md_images[b.slug][title] = rel
+        from viobench.leaderboard.profiles import FOLDER, board_profiles, profile_file
+
+        used: set[str] = set()
+        for b in boards:
+            links[b.slug] = {}
+            for model, (title, png) in board_profiles(b).items():
+                rel = f"{FOLDER}/{profile_file(model, b, used)}"
+                _write(out / rel, png)
+                profiles.append(out / rel)
+                links[b.slug][model] = (rel, title)
     stamp = f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} from " \
             f"{len(loaded.records)} record(s)."
     from viobench.leaderboard.records import ENTRIES_DIR
 
     shown = ["leaderboard/entries, the project's published records" if Path(s).resolve() == ENTRIES_DIR else str(s)
              for s in loaded.sources]
-    md = to_markdown(boards, reference, md_images, shown, loaded.problems)
-    html = to_html(boards, reference, figures, shown, loaded.problems, stamp)
+    md = to_markdown(boards, reference, md_images, shown, loaded.problems, profiles=links)
+    html = to_html(boards, reference, figures, shown, loaded.problems, stamp, profiles=links)
     _write(out / "LEADERBOARD.md", md.encode("utf-8"))
     _write(out / "index.html", html.encode("utf-8"))
     return Site(boards, reference, out / "LEADERBOARD.md", out / "index.html", written, loaded.problems,
-                len(loaded.records))
+                len(loaded.records), profiles)

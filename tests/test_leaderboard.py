@@ -190,6 +190,11 @@ def test_html_is_self_contained_with_figures(grid):
     md = (out / "LEADERBOARD.md").read_text(encoding="utf-8")
     for img in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
         assert (out / img).is_file()
+    # the one kind of file either links to: each model's robustness profile (a PNG next to them)
+    hrefs = re.findall(r'href="([^"#][^"]*)"', text)
+    assert sorted(hrefs) == sorted(f"profiles/{m}_paper.png" for m in MODELS)
+    assert all((out / h).is_file() for h in hrefs)
+    assert sorted(re.findall(r"(?<!!)\[profile\]\(([^)]+)\)", md)) == sorted(hrefs)
 
 
 def test_reference_section_is_apart_and_unranked(grid):

@@ -60,9 +60,10 @@ def test_mce_and_relative_mce_equal_a_hand_computation():
         assert ref[k].value == pytest.approx(1.0) and ref[k].text == "100.0"
     assert (mine["mce"].text, mine["rmce"].text, mine["mce_t_rel"].text, mine["rmce_t_rel"].text) == \
         ("151.2", "191.7", "302.5", "383.3")
-    # the intervals resample (sequence, seed) units: mCE does not depend on the clean runs, whose units differ,
-    # so it has no spread; the relative mCE ranges from both units = 04 (clean 1: (20/30 + 55/15) / 2 = 13/6)
-    # to both = 07 (clean 3: (10/30 + 45/15) / 2 = 5/3), each drawn with probability 1/4
+    # the intervals resample the sequences (here 2 sequences of one seed each, so the (sequence, seed) units):
+    # mCE does not depend on the clean runs, whose units differ, so it has no spread; the relative mCE ranges
+    # from both units = 04 (clean 1: (20/30 + 55/15) / 2 = 13/6) to both = 07 (clean 3: (10/30 + 45/15) / 2 =
+    # 5/3), each drawn with probability 1/4
     assert (mine["mce"].lo, mine["mce"].hi) == pytest.approx((1.5125, 1.5125))
     assert (mine["rmce"].lo, mine["rmce"].hi) == pytest.approx((5 / 3, 13 / 6))
     assert mine["rmce"].interval == "[166.7, 216.7]"
@@ -136,19 +137,57 @@ def test_bootstrap_intervals_are_deterministic_and_reorder_invariant():
     random.Random(7).shuffle(shuffled)   # a fixed, arbitrary order
     assert board_numbers(build_boards(shuffled)) == first
     assert board_numbers(build_boards(list(reversed(recs)))) == first
-    # the interval is the documented one: 2000 resamples of the 9 (sequence, seed) units from default_rng(0),
-    # units in (sequence, seed) order, 2.5th and 97.5th percentiles
+    # the interval is the documented one, computed here by a plain loop: from default_rng(0), first the
+    # (2000, 3) sequence draws, then the (2000, 3, 3) seed draws within each drawn sequence; each resample's
+    # figure is the mean of its 9 (sequence, seed) values; the 2.5th and 97.5th percentiles of the 2000
     (b,) = build_boards(recs)
     v = rows_of(b)["ukf-vio"].values["clean_ate"]
-    units = np.array([next(r.metrics["ate_trans_m"] for r in recs if r.model["name"] == "ukf-vio"
-                           and r.corruption["spec"] == "none" and r.dataset["sequence"] == q
-                           and r.corruption["seed"] == s) for q in ("04", "07", "10") for s in (0, 1, 2)])
-    idx = np.random.default_rng(0).integers(0, 9, size=(RESAMPLES, 9))
-    lo, hi = np.percentile(units[idx].mean(axis=1), [2.5, 97.5])
-    assert (v.value, v.lo, v.hi) == (units.mean(), lo, hi)
+    seqs, seeds = ("04", "07", "10"), (0, 1, 2)
+    value = {(q, s): next(r.metrics["ate_trans_m"] for r in recs if r.model["name"] == "ukf-vio"
+                          and r.corruption["spec"] == "none" and r.dataset["sequence"] == q
+                          and r.corruption["seed"] == s) for q in seqs for s in seeds}
+    rng = np.random.default_rng(0)
+    seq_draws = rng.integers(0, 3, size=(RESAMPLES, 3))
+    seed_draws = rng.integers(0, 3, size=(RESAMPLES, 3, 3))
+    figures = []
+    for k in range(RESAMPLES):
+        drawn = [value[(seqs[seq_draws[k, i]], seeds[seed_draws[k, i, j]])] for i in range(3) for j in range(3)]
+        figures.append(sum(drawn) / len(drawn))
+    lo, hi = np.percentile(figures, [2.5, 97.5])
+    units = np.array([value[(q, s)] for q in seqs for s in seeds])
+    assert v.value == pytest.approx(units.mean(), rel=1e-12)
+    assert (v.lo, v.hi) == pytest.approx((lo, hi), rel=1e-12)
     assert lo < v.value < hi
+    e = mean_estimate(units, clusters=3)
+    assert (e.lo, e.hi, e.n_units) == (v.lo, v.hi, 9)
+    # without clusters: the plain bootstrap of the 9 units as independent draws (the documented default)
+    plain = units[np.random.default_rng(0).integers(0, 9, size=(RESAMPLES, 9))].mean(axis=1)
     e = mean_estimate(units)
-    assert (e.lo, e.hi, e.n_units) == (lo, hi, 9)
+    assert (e.lo, e.hi) == pytest.approx(tuple(np.percentile(plain, [2.5, 97.5])), rel=1e-12)
+
+
+def test_clean_seeds_that_are_copies_do_not_narrow_the_interval():
+    """A clean run draws no random number, so its 3 seeds are one run three times: they carry no more
+    information than one, and the interval of a clean figure must be that of its 3 sequences."""
+    errs = {}
+    for c, _ in PROTOCOLS["paper"].conditions():
+        for q, clean in (("04", 1.0), ("07", 2.0), ("10", 4.0)):
+            for s in (0, 1, 2):
+                e = clean if c == "none" else clean * (2.0 + 0.1 * s)   # corrupted runs differ by seed
+                errs[("m", c, None, q, s)] = {"ate_trans_m": e, "t_rel_pct": e, "rpe_trans_m": e / 10}
+    (b,) = build_boards(toy_records(errs))
+    v = rows_of(b)["m"].values["clean_ate"]
+    assert v.value == pytest.approx(7 / 3)
+    # by hand: a resample draws 3 sequences; all three are the same one with probability 1/27 = 3.7 % > 2.5 %,
+    # so the 2.5th and 97.5th percentiles are the smallest and the largest sequence's clean error, 1 and 4
+    assert (v.lo, v.hi) == (1.0, 4.0) and v.interval == "[1.0000, 4.0000]"
+    # the same as a bootstrap over the 3 sequences alone; the 9 copies as independent units would be narrower
+    three = mean_estimate(np.array([1.0, 2.0, 4.0]))
+    assert (three.lo, three.hi) == (v.lo, v.hi)
+    copies = np.repeat([1.0, 2.0, 4.0], 3)
+    lo9, hi9 = np.percentile(copies[np.random.default_rng(0).integers(0, 9, size=(RESAMPLES, 9))].mean(axis=1),
+                             [2.5, 97.5])
+    assert v.lo < lo9 and hi9 < v.hi
 
 
 def test_a_model_with_half_its_cells_missing_is_listed_unranked_with_n_of_m(tmp_path):

@@ -109,7 +109,7 @@ def _data_verify(args: argparse.Namespace) -> int:
 
 
 PLUGGED_COMMANDS = ("viobench.cli_corruptions", "viobench.cli_run", "viobench.cli_report", "viobench.cli_score",
-                    "viobench.cli_leaderboard", "viobench.cli_train")
+                    "viobench.cli_leaderboard", "viobench.cli_train", "viobench.cli_vocab")
 
 
 def build_parser() -> argparse.ArgumentParser:

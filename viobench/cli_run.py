@@ -137,7 +137,10 @@ def _run(args: argparse.Namespace) -> int:
         args.corruption, args.sequences = ",".join(grid["corruptions"]), ",".join(grid["sequences"])
         args.severity = ",".join("paper" if s is None else str(s) for s in grid["severities"])
         args.seeds = ",".join(str(s) for s in grid["seeds"])
-    problems = preflight(models, config)  # before any data is prepared: every cell of these models would fail
+    from viobench.baselines import orbslam3
+
+    # before any data is prepared: every cell of these models would fail
+    problems = preflight(models, config) + orbslam3.preflight(models, config)
     if not problems:
         problems = check_grid(models, config, args.frames, args.dataset, args.root, args.raw_root,
                               _csv(args.sequences))
@@ -145,6 +148,7 @@ def _run(args: argparse.Namespace) -> int:
         for msg in problems:
             print(f"viobench: error: {msg}", file=sys.stderr)
         return 2
+    orbslam3.prepare(models, config)  # viobench's ORB vocabulary, built once here rather than in a worker
     seeds = []
     for s in _csv(args.seeds) or ["0"]:
         try:

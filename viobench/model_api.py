@@ -30,6 +30,7 @@ class SequenceInfo:
     stereo: bool  # whether observations carry `image_right`
     imu_window: int  # IMU samples per observation (padded)
     imu_rate_hz: float | None = None
+    frame_rate_hz: float | None = None  # mean camera rate of the sequence (frames - 1) / duration
 
 
 @dataclass
@@ -149,4 +150,5 @@ def sequence_info(env) -> SequenceInfo:
     return SequenceInfo(name=seq.name, num_frames=len(seq), image_size=(w, h), K=K,
                         baseline_m=seq.calib.baseline_m, T_cam0_imu=seq.calib.T_cam0_imu,
                         has_imu=imu is not None, stereo=base.stereo, imu_window=base.K,
-                        imu_rate_hz=None if imu is None else (imu.nominal_rate_hz or imu.rate_hz))
+                        imu_rate_hz=None if imu is None else (imu.nominal_rate_hz or imu.rate_hz),
+                        frame_rate_hz=(len(seq) - 1) / seq.duration_s if len(seq) > 1 and seq.duration_s > 0 else None)

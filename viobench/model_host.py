@@ -8,7 +8,11 @@ debugging and for the benchmarks' baseline). The runner drives either through th
     host.start()                       -> whether the model batches
     host.reset(infos, seeds)           -> seconds
     host.step(observations)            -> StepResult (observations[i] None: slot i is over)
+    host.diagnostics()                 -> what the model reports of each slot's episode (or None each)
     host.close()                       -> the model process's memory figures (or {})
+
+A model may define `diagnostics() -> dict` (one slot) or `diagnostics_batch() -> list[dict]`: numbers and
+short strings about the episode just run (tracking rate, maps, ...), stored in the record's `diagnostics`.
 """
 
 from __future__ import annotations
@@ -118,6 +122,23 @@ class ModelCaller:
                 has_cov[i] = True
         return StepResult(poses, covs, has_cov, errors, dt)
 
+    def diagnostics(self) -> list:
+        """Each slot's `diagnostics()` (JSON-ready), None where the model has none; raises ModelCallError."""
+        name = "diagnostics_batch" if self.batched else "diagnostics"
+        fn = getattr(self.model, name, None)
+        if not callable(fn):
+            return [None] * self.slots
+        try:
+            out = fn()
+            out = list(out) if self.batched else [out]
+            if len(out) != self.slots:
+                raise ValueError(f"{name} returned {len(out)} entries for {self.slots} slots")
+            from viobench.results import jsonable
+
+            return [None if d is None else jsonable(dict(d)) for d in out]
+        except Exception as e:
+            raise ModelCallError(f"model.{name}", type(e).__name__, _text(e)) from e
+
 
 class InProcessHost:
     """A model in the runner's own process (`isolation="none"`): no isolation, no limits, nothing copied."""
@@ -142,6 +163,9 @@ class InProcessHost:
 
     def step(self, observations: list) -> StepResult:
         return self.caller.step(observations)
+
+    def diagnostics(self) -> list:
+        return self.caller.diagnostics()
 
     def close(self) -> dict:
         self.caller = None

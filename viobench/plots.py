@@ -145,7 +145,7 @@ def _levels(cells: pd.DataFrame, model: str) -> tuple[pd.DataFrame, list[str], p
     paper["level"] = [paper_level(x) for x in paper["corruption"]]
     paper = paper[paper["level"].notna()]
     have = set(zip(lv["corruption"], lv["level"]))
-    paper = paper[[(x, lv_) not in have for x, lv_ in zip(paper["corruption"], paper["level"])]]
+    paper = paper[np.array([(x, lv_) not in have for x, lv_ in zip(paper["corruption"], paper["level"])], dtype=bool)]
     lv = pd.concat([lv, paper.astype({"level": int})], ignore_index=True)
     seq_sets = [set(gs["sequence"]) for _, gs in lv.groupby(["corruption", "level"])]
     common = sorted(set.intersection(*seq_sets))

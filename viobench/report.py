@@ -36,7 +36,8 @@ import pandas as pd
 
 from viobench.alignment import CONDITIONING_THRESHOLD
 from viobench.labels import paper_level, slug
-from viobench.tables import (CLEAN, CONDITIONED, HEADLINE, MEAN, METRIC_LABELS, TABLE_METRICS, Cell, Table,
+from viobench.tables import (CLEAN, CONDITIONED, DIAGNOSTIC_KEYS, HEADLINE, MEAN, METRIC_LABELS, TABLE_METRICS, Cell,
+                             Table,
                              aggregate, fmt_mean_std, fmt_num, fmt_rel, order_conditions, records_frame,
                              seed_means_over_sequences, to_csv, to_markdown, to_tex)
 
@@ -242,6 +243,11 @@ def build_tables(records: Iterable[Any], model: str | None = None,
                 rows = _level_rows(m, conds, levels)
                 tables.append(b.table(slug("severity", m, *suffix), f"Severity levels of {m} ({where})",
                                       "Degradation@level", rows, ds, al, relative=True))
+        for m in ([model] if model else models):
+            if m in models:
+                t = tracking_table(g, m, ds, al)
+                if t is not None:
+                    tables.append(t)
         variants = [v for v in ABLATION if v in models]
         if any(v in models for v in ABLATION[:-1]):
             rows = [(v, v, CLEAN) for v in variants]
@@ -250,6 +256,39 @@ def build_tables(records: Iterable[Any], model: str | None = None,
         messages.append("Ablation table (paper Table 3): no ablation variant is stored yet (expected models: "
                         + ", ".join(ABLATION[:-1]) + ", and proposed); nothing to show.")
     return tables, messages
+
+
+def tracking_table(g: pd.DataFrame, model: str, ds: str, al: str) -> Table | None:
+    """What the model said of its tracking (`diagnostics`): frames tracked OK, maps, IMU initialisation and
+    real-time factor per condition and sequence, mean over seeds; None when it reports none."""
+    c = g[(g["model"] == model) & g["tracked_ok_fraction"].notna()]
+    if c.empty:
+        return None
+    inertial = c["imu_init_s"].notna().any() or c["model"].str.contains("inertial").any()
+    subcols = ["OK %", "maps"] + (["IMU init s"] if inertial else []) + ["RT factor"]
+    seqs = sorted(set(c["sequence"]))
+    rows = []
+    for cond in order_conditions(c["condition"]):
+        cells = []
+        for sq in seqs:
+            x = c[(c["condition"] == cond) & (c["sequence"] == sq)]
+            if x.empty:
+                cells += [Cell("-") for _ in subcols]
+                continue
+            vals = [f"{100 * x['tracked_ok_fraction'].mean():.1f}", f"{x['maps'].mean():.3g}"]
+            if inertial:
+                v = x["imu_init_s"]
+                vals.append("never" if v.isna().all() else f"{v.mean():.1f}")
+            vals.append(f"{x['realtime_factor'].mean():.2f}" if x["realtime_factor"].notna().any() else "-")
+            cells += [Cell(v) for v in vals]
+        rows.append((cond, cells))
+    caption = [f"Dataset: {ds}; seeds {', '.join(str(int(s)) for s in sorted(set(c['seed'].dropna())))} (mean).",
+               "OK %: frames tracked OK of the frames fed (omitted frames are not fed); maps: maps started "
+               "(1 = never lost); IMU init s: seconds until the IMU was initialised; RT factor: sequence time / "
+               "wall time with pacing (> 1: faster than real time). From the records' `diagnostics`."]
+    data = c[["condition", "sequence", "seed", *DIAGNOSTIC_KEYS]].reset_index(drop=True)
+    return Table(slug("tracking", model, ds, al), f"Tracking of {model} ({ds})", caption, "Condition", seqs,
+                 subcols, rows, data=data)
 
 
 # ------------------------------------------------------------------ writing

@@ -4,7 +4,7 @@ A record is self-describing: it names the model and its configuration, the corru
 (`viobench.corruptions.describe(env)`) and its seed, the dataset and its checksum, the metrics with their
 alignment and units, the timings, the status, the versions of the code and the trajectory files.
 
-Schema (version 1; every key is always present, `null` where there is nothing):
+Schema (version 1; every key but `diagnostics` is always present, `null` where there is nothing):
 
     schema_version   1
     kind             "viobench.result"
@@ -26,6 +26,8 @@ Schema (version 1; every key is always present, `null` where there is nothing):
     versions         {viobench, git_commit ("unknown" outside a git checkout), python, numpy}
     files            {kitti, tum, plot}: paths relative to the output folder, null when not written
     created          UTC time, ISO 8601
+    diagnostics      only for models that report them (`model.diagnostics()`): what the model says of the
+                     episode, e.g. ORB-SLAM3's tracked fraction and maps; absent otherwise
 
 `to_json()` / `from_json(text)` / `read_record(path)`; anything that is not a valid record of a known
 schema version raises `RecordError` (a ValueError) naming the file and the field.
@@ -113,6 +115,7 @@ class ResultRecord:
     versions: dict[str, Any]
     files: dict[str, Any] = field(default_factory=lambda: {"kitti": None, "tum": None, "plot": None})
     created: str = field(default_factory=now_iso)
+    diagnostics: dict[str, Any] | None = None
     schema_version: int = SCHEMA_VERSION
     kind: str = KIND
     # files a worker produced for the driver to write (relative path -> bytes); never serialised
@@ -147,6 +150,8 @@ class ResultRecord:
     # ------------------------------------------------------------ JSON
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "artifacts"}
+        if d["diagnostics"] is None:
+            del d["diagnostics"]  # records of models without diagnostics stay as they were
         order = ["schema_version", "kind", "cell_hash", "cell_id"]
         out = {k: d.pop(k) for k in order}
         out.update(d)
@@ -189,6 +194,8 @@ def validate(d: Any, where: str | Path | None = None) -> None:
             raise RecordError(where, f"field {key!r} is {d.get(key)!r}, expected a non-empty string")
     if len(d["cell_hash"]) != 64 or any(c not in "0123456789abcdef" for c in d["cell_hash"]):
         raise RecordError(where, f"field 'cell_hash' is {d['cell_hash']!r}, expected 64 hex digits (sha256)")
+    if d.get("diagnostics") is not None and not isinstance(d["diagnostics"], dict):
+        raise RecordError(where, f"field 'diagnostics' is a JSON {type(d['diagnostics']).__name__}, expected an object")
     for key, (typ, need) in _SECTIONS.items():
         sec = d.get(key)
         if not isinstance(sec, typ):

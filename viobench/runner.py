@@ -264,6 +264,7 @@ def _host_group(runs: list[CellRun], isolation: str, limits: Limits | None, mode
                 _host_group([r], isolation, limits, model_factory)
             return
         drive(runs, host)
+        _collect_diagnostics(runs, host)
     finally:
         if host is not None:
             figures = host.close() or {}
@@ -274,6 +275,27 @@ def _host_group(runs: list[CellRun], isolation: str, limits: Limits | None, mode
                     t["worker_start_s"] = host.startup_s
                     t["ipc_ms_per_frame"] = host.ipc_s / max(1, sum(x.n_steps for x in runs)) * 1e3
                 t.update(figures if figures else (mem.summary() if mem is not None else {}))
+
+
+def _collect_diagnostics(runs: list[CellRun], host) -> None:
+    """Each run's `model.diagnostics()` into its record; a model that fails to report fails no cell."""
+    if not any(r.n_steps for r in runs):
+        return
+    try:
+        diags = host.diagnostics()
+    except (ModelCallError, WorkerFailure) as e:
+        for r in runs:
+            if r.n_steps:
+                r.rec.diagnostics = {"error": _failure_text(e)}
+        return
+    except Exception as e:  # nothing about diagnostics may stop the grid
+        for r in runs:
+            if r.n_steps:
+                r.rec.diagnostics = {"error": f"diagnostics could not be read: {error_text(e)}"}
+        return
+    for r, d in zip(runs, diags):
+        if r.n_steps and d is not None:
+            r.rec.diagnostics = d
 
 
 # ------------------------------------------------------------------ after the loop

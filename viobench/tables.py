@@ -65,6 +65,10 @@ def dataset_label(record: Any) -> str:
     return source if not frames else f"{source}, frames {frames[0]}:{frames[1]}"
 
 
+# what a model's `diagnostics()` may report that the tables show (the ORB-SLAM3 models report all four)
+DIAGNOSTIC_KEYS = ("tracked_ok_fraction", "maps", "imu_init_s", "realtime_factor")
+
+
 def records_frame(records: Iterable[Any]) -> pd.DataFrame:
     """One row per ResultRecord: grid coordinates, dataset source, alignment, status, metrics, files, and the
     alignment's conditioning (`conditioning_ratio` s2/s1, NaN when not recorded; `ill_conditioned`)."""
@@ -89,11 +93,15 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
         cond = r.metric("alignment_conditioning") if r.ok else None
         row["conditioning_ratio"] = float(cond["ratio"]) if isinstance(cond, dict) else np.nan
         row["ill_conditioned"] = r.ok and ate_rot_ill_conditioned(r.metrics)
+        diag = getattr(r, "diagnostics", None) or {}
+        for k in DIAGNOSTIC_KEYS:
+            v = diag.get(k)
+            row[k] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
         rows.append(row)
     cols = ["dataset", "source", "alignment", "model", "corruption", "severity", "condition", "sequence", "seed",
             "status",
             "reason", "cell_id", "root", "frame_start", "n_frames", "kitti_file", "tum_file", *METRIC_KEYS,
-            "conditioning_ratio", "ill_conditioned"]
+            "conditioning_ratio", "ill_conditioned", *DIAGNOSTIC_KEYS]
     return pd.DataFrame(rows, columns=cols)
 
 

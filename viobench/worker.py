@@ -218,7 +218,8 @@ class ProcessHost:
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "viobench.worker_main", str(child.fileno()), str(os.getpid())],
-                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True, close_fds=True,
+                env=dict(os.environ, VIOBENCH_WORKER="1"))
         except BaseException:
             os.unlink(path)
             parent.close()
@@ -282,6 +283,12 @@ class ProcessHost:
     # ------------------------------------------------------------ calls
     def reset(self, infos: list, seeds: list[int]) -> float:
         return self._call(("reset", (list(infos), [int(s) for s in seeds])), "model.reset")
+
+    def diagnostics(self) -> list:
+        """What the model reports of each slot's episode; None each when the worker is gone."""
+        if self.conn is None or self.proc is None or self.proc.poll() is not None:
+            return [None] * self.slots
+        return self._call(("diagnostics", None), "model.diagnostics", step_limit=60.0)
 
     def step(self, observations: list) -> StepResult:
         active = bytearray(b"S")

@@ -75,6 +75,8 @@ def serve(conn: Connection) -> None:
             op, arg = pickle.loads(data)
             if op == "reset":
                 _send(conn, "ok", caller.reset(*arg))
+            elif op == "diagnostics":
+                _send(conn, "ok", caller.diagnostics())
             elif op == "close":
                 _send(conn, "ok", mem.summary())
                 return
