@@ -13,9 +13,11 @@ rewrite what was output, and the final trajectory file is never read.
   or the first frame of a new map: the fallback, the last tracked motion scaled to the frame interval
   (constant velocity); in the inertial mode, ORB-SLAM3's own IMU prediction when it gives a pose while
   RECENTLY_LOST. Its covariance is the nominal one times `fallback_inflation`.
-- A new map (ORB-SLAM3 resets or starts a map after losing track) or a big map change (`map_changed()`:
-  loop closure, merge, global BA) re-anchors on the current pose: the trajectory is bridged by the
-  fallback, never restarted from the identity.
+- A new map (ORB-SLAM3 resets or starts a map after losing track) or a move of the world frame (a big map
+  change, `map_changed()`: loop closure, merge, global BA; in the inertial mode each map's IMU
+  initialisation and the two inertial bundle adjustments that re-align gravity, "VIBA 1/2", read from
+  ORB-SLAM3's log in a worker) outputs the fallback for the frames during the change and re-anchors on the
+  next quiet tracked frame: the trajectory is bridged, never restarted from the identity.
 
 ORB-SLAM3 reports no covariance: OK frames carry a nominal one (`sigma_t` m + `sigma_t_rel` of the step,
 `sigma_r` rad), so NEES and coverage of these models are not meaningful and say so in docs/BASELINES.md.
@@ -24,8 +26,8 @@ Pacing: ORB-SLAM3 is built for a real-time stream; its local mapping runs in its
 left between frames, and a stream fed faster than local mapping keeps up loses track (on embedded 04 at
 full speed on 2 loaded cores: 30 frames RECENTLY_LOST near frame 215 and a second map; paced, none).
 `pace="idle"` (default) feeds the next frame once ORB-SLAM3's own threads have been idle for
-`idle_ms` (their CPU time, read from the process, stops growing), at most `max_wait_s` after the last
-frame: the pace the system needs on whatever machine runs it. `pace=1.0` feeds no faster than the
+`idle_ms` (their CPU time, read from the process, grows by less than a tenth of a core), at most
+`max_wait_s` after the last frame: the pace the system needs on whatever machine runs it. `pace=1.0` feeds no faster than the
 sequence's frame rate (ORB-SLAM3's own examples), `pace=2.0` twice as fast, `pace=0` as fast as tracking
 goes.
 
@@ -122,39 +124,40 @@ class OrbSlam3:
         self.fallback_inflation = float(fallback_inflation)
         self.quiet = bool(quiet)
         self.slam = None
-        self._dir: tempfile.TemporaryDirectory | None = None
+        self._log = None
 
     # ------------------------------------------------------------ episode
     def reset(self, info: SequenceInfo, seed: int) -> None:
-        import pyorbslam3
-
         self._shutdown()
-        from viobench.baselines.orbslam3_settings import write_settings
-
         self.info = info
-        self._dir = tempfile.TemporaryDirectory(prefix="viobench-orbslam3-")
         self._log = None
         self.in_viba = False
+        work = tempfile.TemporaryDirectory(prefix="viobench-orbslam3-")
         if self.quiet and os.environ.get("VIOBENCH_WORKER") == "1":
             # ORB-SLAM3 prints its map events on std::cout; in a worker (whose stdout is the terminal) they go
-            # to a log that is read after every frame (`_events`), so IMU re-initialisations are seen
-            self._log = _stdout_to_log(Path(self._dir.name) / "orbslam3.log")
-        settings = write_settings(Path(self._dir.name) / "settings.yaml", info, self.inertial, self.opts)
-        vocab = resolve_vocabulary(self.vocabulary, build=True, progress=False)
-        sensor = pyorbslam3.Sensor.IMU_STEREO if self.inertial else pyorbslam3.Sensor.STEREO
-        t0 = time.perf_counter()
-        self.slam = pyorbslam3.Slam(str(vocab), str(settings), sensor)
-        self.load_s = time.perf_counter() - t0
+            # to a log that is read after every frame (`_events`), so IMU re-alignments and resets are seen
+            self._log = _stdout_to_log(Path(work.name) / "orbslam3.log")
+        elif self.inertial:
+            warnings.warn("orbslam3-stereo-inertial outside a worker process (--isolation none, quiet=False) cannot "
+                          "read ORB-SLAM3's log: the gravity re-alignments 5 and 15 s after the IMU initialisation "
+                          "are not bridged", stacklevel=2)
+        try:
+            t0 = time.perf_counter()
+            self.slam = self._open_slam(info, Path(work.name))
+            self.load_s = time.perf_counter() - t0
+        finally:
+            work.cleanup()  # ORB-SLAM3 has read its settings; the open log stays readable without its name
+        self.maps_logged = 0
         if self._log is not None:
-            self._log.read()  # start-up messages (the first map's creation) are no change
-        self.vocabulary_path = str(vocab)
+            self._events()  # start-up messages: the first map's creation
         self.anchor: np.ndarray | None = None  # T_w_cam of the last frame whose pose was used
         self.t_anchor: float | None = None
         self.since_anchor = np.eye(4)  # composition of what was output since the anchor frame
         self.velocity: np.ndarray | None = None  # (6,) per second, of the last tracked motion
         self.prev_state: str | None = None
+        self.imu_was_init = False
         self.t_prev: float | None = None
-        self.t_first: float | None = None
+        self.t_first_fed: float | None = None
         self.t_last_fed: float | None = None
         self.wall_last_fed: float | None = None
         self.wall_first_fed: float | None = None
@@ -168,10 +171,20 @@ class OrbSlam3:
         self.wait_s = 0.0
         self.imu_init_s: float | None = None
 
+    def _open_slam(self, info: SequenceInfo, work: Path):
+        """ORB-SLAM3 with settings written from `info` into `work` (tests replace this with a scripted fake)."""
+        import pyorbslam3
+
+        from viobench.baselines.orbslam3_settings import write_settings
+
+        settings = write_settings(work / "settings.yaml", info, self.inertial, self.opts)
+        vocab = resolve_vocabulary(self.vocabulary, build=True, progress=False)
+        self.vocabulary_path = str(vocab)
+        sensor = pyorbslam3.Sensor.IMU_STEREO if self.inertial else pyorbslam3.Sensor.STEREO
+        return pyorbslam3.Slam(str(vocab), str(settings), sensor)
+
     def step(self, obs: dict[str, Any]) -> Estimate:
         t = float(obs["t"])
-        if self.t_first is None:
-            self.t_first = t
         dt = 0.0 if self.t_prev is None else t - self.t_prev
         self.n_steps += 1
         if self.inertial:
@@ -185,22 +198,31 @@ class OrbSlam3:
         state = res.state.name
         self.states[state] = self.states.get(state, 0) + 1
         ok = state in _OK and res.pose_valid
-        new_map = ok and self.prev_state not in (*_OK, "RECENTLY_LOST")
+        reset_logged = self._events()
+        new_map = ok and (self.prev_state not in (*_OK, "RECENTLY_LOST") or reset_logged)
         self.prev_state = state
-        changed = bool(self.slam.map_changed()) or self._events()
-        if self.inertial and self.imu_init_s is None and self.slam.imu_initialized():
-            self.imu_init_s = t - self.t_first
-            changed = True  # the IMU initialisation turns the map to gravity: the world frame moved
-        if changed:
-            self.anchor = None  # the anchor's pose is in the old world frame: re-anchor on the next tracked frame
+        changed = bool(self.slam.map_changed()) or self.world_moved or reset_logged
+        init = self.inertial and bool(self.slam.imu_initialized())
+        if init and not self.imu_was_init:  # each map's IMU initialisation turns that map to gravity
+            changed = True
+            if self.imu_init_s is None:
+                self.imu_init_s = t - self.t_first_fed
+        self.imu_was_init = init
+        if ok:
+            self.n_ok += 1
+            if new_map:
+                self.maps += 1
+        if changed and not first:
+            # T may already be in the moved frame, or not yet: use neither; re-anchor on a later quiet frame
+            self.anchor = None
+            if ok:
+                self.bridged += 1
+            return self._fallback(dt, None)
         if not ok:
             pred = np.asarray(res.pose_wc, dtype=np.float64) if (self.inertial and res.pose_valid
                                                                   and self.anchor is not None) else None
             return self._fallback(dt, pred)
-        self.n_ok += 1
         T = np.asarray(res.pose_wc, dtype=np.float64)
-        if new_map:
-            self.maps += 1
         if first:
             self.anchor, self.since_anchor, self.t_anchor = T, np.eye(4), t
             return self._estimate(np.zeros(6), fallback=False)
@@ -210,12 +232,11 @@ class OrbSlam3:
             self.anchor, self.since_anchor, self.t_anchor = T, np.eye(4), t
             return out
         rel = invert(self.anchor) @ T  # anchor -> current, in the current map
-        span = t - self.t_anchor if self.t_anchor is not None else dt
         out_T = invert(self.since_anchor) @ rel
+        span = t - self.t_anchor
         if span > 0:
             self.velocity = pose_to_vec(rel) / span
-        self.anchor, self.since_anchor = T, np.eye(4)
-        self.t_anchor = t
+        self.anchor, self.since_anchor, self.t_anchor = T, np.eye(4), t
         return self._estimate(pose_to_vec(out_T), fallback=False)
 
     # ------------------------------------------------------------ pieces
@@ -231,18 +252,28 @@ class OrbSlam3:
             self.imu_t_sent = float(ts[keep].max())
 
     def _events(self) -> bool:
-        """Whether ORB-SLAM3's log since the last frame tells of a change of the world frame: an inertial
-        bundle adjustment that re-aligns gravity (VIBA 1 and 2, seconds after the IMU initialisation), a
-        map reset, merge or loop correction. Only in a worker; elsewhere `map_changed()` alone is used."""
+        """Read ORB-SLAM3's log since the last frame (only in a worker): sets `world_moved` while an inertial
+        bundle adjustment re-aligns gravity (between "start VIBA" and "end VIBA", 5 and 15 s after the IMU
+        initialisation) or a loop or merge moves the map, counts the maps started, and returns whether the
+        active map was reset or a new one started."""
+        self.world_moved = False
         if self._log is None:
             return False
         text = self._log.read().decode("utf-8", "replace")
-        for line in text.splitlines():  # between "start VIBA" and "end VIBA" the map is being turned
+        reset = False
+        for line in text.splitlines():
             if "start VIBA" in line:
                 self.in_viba = True
             elif "end VIBA" in line:
                 self.in_viba = False
-        return self.in_viba or any(m in text for m in _WORLD_CHANGES)
+                self.world_moved = True
+            if any(m in line for m in _MAP_STARTS):
+                reset = True
+                self.maps_logged += "Creation of new map with id" in line
+            elif any(m in line for m in _WORLD_MOVES):
+                self.world_moved = True
+        self.world_moved = self.world_moved or self.in_viba
+        return reset
 
     def _wait(self, t: float) -> None:
         """Hold the next frame back as `pace` says (see the module docstring)."""
@@ -252,14 +283,14 @@ class OrbSlam3:
         if self.pace == "idle":
             deadline = self.wall_last_fed + self.max_wait_s
             others = time.process_time() - time.thread_time()  # CPU time of ORB-SLAM3's own threads
-            quiet_since = t0
+            quiet_since = prev = t0
             while True:
                 time.sleep(self.idle_s / 4)
                 now = time.perf_counter()
                 o = time.process_time() - time.thread_time()
-                if o - others > self.idle_s / 8:  # they ran in that slice
+                if o - others > 0.1 * (now - prev):  # they used more than a tenth of a core in that slice
                     quiet_since = now
-                others = o
+                others, prev = o, now
                 if now - quiet_since >= self.idle_s or now >= deadline:
                     break
         elif self.pace > 0:
@@ -288,7 +319,7 @@ class OrbSlam3:
         self.n_fed += 1
         self.t_last_fed, self.wall_last_fed = t, t0
         if self.wall_first_fed is None:
-            self.wall_first_fed = t0
+            self.wall_first_fed, self.t_first_fed = t0, t
         return res
 
     def _fallback(self, dt: float, predicted: np.ndarray | None) -> Estimate:
@@ -313,12 +344,13 @@ class OrbSlam3:
     def diagnostics(self) -> dict[str, Any]:
         """What ORB-SLAM3 did in this episode (stored in the record's `diagnostics`)."""
         track = np.asarray(self.track_s) if self.track_s else np.zeros(1)
-        span = (self.t_last_fed - self.t_first) if self.t_last_fed is not None and self.t_first is not None else 0.0
+        span = (self.t_last_fed - self.t_first_fed) if self.t_last_fed is not None else 0.0
         wall = (self.wall_last_fed + track[-1] - self.wall_first_fed) if self.n_fed > 1 else 0.0
         d = {"system": "ORB-SLAM3 (pyorbslam3)", "mode": "stereo-inertial" if self.inertial else "stereo",
              "frames": self.n_steps, "frames_fed": self.n_fed, "frames_omitted": self.n_omitted,
-             "tracked_ok": self.n_ok, "tracked_ok_fraction": self.n_ok / self.n_fed if self.n_fed else 0.0,
-             "maps": self.maps, "bridged_frames": self.bridged, "states": dict(sorted(self.states.items())),
+             "tracked_ok": self.n_ok, "tracked_ok_fraction": self.n_ok / self.n_fed if self.n_fed else None,
+             "maps": self.maps, "maps_logged": self.maps_logged if self._log is not None else None,
+             "bridged_frames": self.bridged, "states": dict(sorted(self.states.items())),
              "track_ms_mean": float(track.mean() * 1e3), "track_ms_p95": float(np.percentile(track, 95) * 1e3),
              "pace": self.pace, "wait_s": self.wait_s,
              "realtime_factor": float(span / wall) if wall > 0 and span > 0 else None,
@@ -336,17 +368,15 @@ class OrbSlam3:
             except Exception:
                 pass
             self.slam = None
-        if getattr(self, "_log", None) is not None:
+        if self._log is not None:
             self._log.close()
             self._log = None
-        if self._dir is not None:
-            self._dir.cleanup()
-            self._dir = None
 
 
-# ORB-SLAM3's messages of a change of the world frame (LocalMapping, LoopClosing, Atlas)
-_WORLD_CHANGES = ("start VIBA", "end VIBA", "Reseting active map", "Reseting Local Mapper", "Merge detected",
-                  "Loop detected", "Creation of new map")
+# ORB-SLAM3 0.1.1 (pyorbslam3)'s messages: a map (re)started, and the world frame of the map moved
+_MAP_STARTS = ("Creation of new map with id", "Reseting", "reseting", "A new map is started")
+_WORLD_MOVES = ("Loop detected", "Merge detected", "Updating map", "Map updated", "Change to map", "Timestamp jump",
+                "bad imu")
 
 
 def _stdout_to_log(path: Path):

@@ -192,3 +192,126 @@ def test_a_segfault_in_orbslam3_fails_its_cell_and_the_others_complete(prepared_
     assert not crashed.ok and crashed.status["error_type"] == "WorkerCrashed" and crashed.status["frame"] == 12
     assert "killed by SIGSEGV" in crashed.reason
     assert by["orbslam3-stereo"].ok and by["orbslam3-stereo"].diagnostics["frames_fed"] == 20
+
+
+# ------------------------------------------------------------------ the state machine, on a scripted ORB-SLAM3
+class _State:
+    def __init__(self, name):
+        self.name = name
+
+
+class _Res:
+    def __init__(self, state, pose):
+        self.state, self.pose_wc = _State(state), pose
+        self.pose_valid = pose is not None
+
+
+class FakeSlam:
+    """Replays a script of (state, T_w_cam or None, map_changed, imu_initialised) per fed frame."""
+
+    def __init__(self, script):
+        self.script, self.k = list(script), -1
+
+    def track_stereo(self, left, right, t, imu=None):
+        self.k += 1
+        state, pose, _, _ = self.script[self.k]
+        return _Res(state, None if pose is None else np.array(pose))
+
+    def map_changed(self):
+        return self.script[self.k][2]
+
+    def imu_initialized(self):
+        return self.script[self.k][3]
+
+    def shutdown(self):
+        pass
+
+
+class Scripted(orbslam3.OrbSlam3):
+    script: list = []
+
+    def _open_slam(self, info, work):
+        self.vocabulary_path = "fake.txt"
+        return FakeSlam(self.script)
+
+
+def drive(monkeypatch, script, valid=None, inertial=False):
+    """The composed trajectory (N, 4, 4) and the model, for a script; 1 m a frame along z, 0.1 s a frame."""
+    from viobench.geometry import integrate_relative, vec_to_pose
+
+    monkeypatch.setattr(orbslam3, "available", lambda: None)
+    model = Scripted(inertial=inertial, pace=0)
+    model.script = [s for s, v in zip(script, valid or [1] * len(script)) if v]
+    with pytest.warns(UserWarning) if inertial else _nothing():
+        model.reset(info_04(), 0)
+    outs = []
+    img = np.zeros((4, 4), np.uint8)
+    for k, v in enumerate(valid or [1] * len(script)):
+        obs = {"t": np.float64(0.1 * k), "image_valid": np.int64(v), "image": img, "image_right": img,
+               "imu": np.zeros((11, 6), np.float32), "imu_mask": np.zeros(11, np.uint8), "imu_t": np.zeros(11)}
+        outs.append(model.step(obs).pose)
+    return integrate_relative(np.array([vec_to_pose(v) for v in outs[1:]])), model
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def at(z, yaw=0.0):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("y", yaw).as_matrix()
+    T[2, 3] = z
+    return T
+
+
+def test_tracked_frames_compose_to_orbslam3s_online_trajectory(monkeypatch):
+    traj, m = drive(monkeypatch, [("OK", at(k), False, False) for k in range(6)])
+    np.testing.assert_allclose(traj[:, 2, 3], np.arange(6.0), atol=1e-12)
+    d = m.diagnostics()
+    assert d["tracked_ok_fraction"] == 1.0 and d["maps"] == 1 and d["bridged_frames"] == 0
+
+
+def test_an_omitted_frame_is_constant_velocity_and_corrected_on_the_next_tracked_frame(monkeypatch):
+    script = [("OK", at(k * (1 + 0.5 * (k >= 3))), False, False) for k in range(6)]  # speeds up at frame 3
+    traj, m = drive(monkeypatch, script, valid=[1, 1, 1, 0, 1, 1])
+    assert traj[3, 2, 3] == pytest.approx(3.0)  # the omitted frame: the last motion, 1 m
+    np.testing.assert_allclose(traj[[4, 5], 2, 3], [6.0, 7.5], atol=1e-12)  # back on ORB-SLAM3's poses
+    assert m.diagnostics()["frames_omitted"] == 1 and m.diagnostics()["frames_fed"] == 5
+
+
+def test_a_new_map_after_a_loss_is_bridged_not_restarted(monkeypatch):
+    script = [("OK", at(k), False, False) for k in range(4)] + [("RECENTLY_LOST", at(4), False, False),
+                                                               ("LOST", None, False, False),
+                                                               ("NOT_INITIALIZED", None, False, False)]
+    script += [("OK", at(k - 7, yaw=0.0) @ np.eye(4), False, False) for k in range(7, 11)]  # new map, new origin
+    traj, m = drive(monkeypatch, script)
+    z = traj[:, 2, 3]
+    np.testing.assert_allclose(np.diff(z), np.ones(10), atol=1e-12)  # 1 m a frame throughout: no jump, no restart
+    d = m.diagnostics()
+    assert d["maps"] == 2 and d["bridged_frames"] == 1 and d["tracked_ok"] == 8
+
+
+def test_a_moved_world_frame_is_never_differenced_across(monkeypatch):
+    turn = at(0.0, yaw=np.pi / 2)  # a loop correction or gravity alignment turns the world about its origin
+    script = [("OK", at(k), False, False) for k in range(4)]
+    script += [("OK", turn @ at(k), k == 4, False) for k in range(4, 9)]
+    traj, m = drive(monkeypatch, script)
+    np.testing.assert_allclose(np.diff(traj[:, 2, 3]), np.ones(8), atol=1e-9)
+    np.testing.assert_allclose(traj[:, 0, 3], 0.0, atol=1e-9)
+    assert m.diagnostics()["bridged_frames"] == 2  # the frame of the change and the re-anchoring one
+
+
+def test_each_imu_initialisation_moves_the_world_in_the_inertial_mode(monkeypatch):
+    turn = at(0.0, yaw=np.pi / 2)
+    script = [("NOT_INITIALIZED", None, False, False)] + [("OK", at(k), False, False) for k in range(1, 4)]
+    script += [("OK", turn @ at(k), False, True) for k in range(4, 8)]
+    traj, m = drive(monkeypatch, script, inertial=True)
+    assert np.all(np.abs(traj[:, 0, 3]) < 1e-9)  # never a sideways jump
+    d = m.diagnostics()
+    assert d["imu_initialised"] and d["imu_init_s"] == pytest.approx(0.4)  # frame 4: 0.4 s after the first fed one
