@@ -270,7 +270,9 @@ def test_schema_is_draft_2020_12_and_entries_validate():
     for f in files:
         rec = read_validated(f)
         assert rec.dataset["source"] == "embedded-rendered"
-        assert rec.ok or rec.reason.startswith("model.step raised RuntimeError: lost track")  # published as measured
+        # published as measured: a baseline's lost track, or a native crash of ORB-SLAM3 (a failed record)
+        assert rec.ok or rec.reason.startswith(("model.step raised RuntimeError: lost track",
+                                                "the model's worker process was killed by SIG")), rec.reason
     loaded = load_sources()  # the default: leaderboard/entries/
     assert len(loaded.records) == len(files)
     assert {r.model["name"] for r in loaded.records} >= {"stereo-vo", "ukf-vio", "imu-only"}
