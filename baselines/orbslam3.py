@@ -23,8 +23,9 @@ ORB-SLAM3 reports no covariance: OK frames carry a nominal one (`sigma_t` m + `s
 `sigma_r` rad), so NEES and coverage of these models are not meaningful and say so in docs/BASELINES.md.
 
 Pacing: ORB-SLAM3 is built for a real-time stream; its local mapping runs in its own thread on the time
-left between frames, and a stream fed faster than local mapping keeps up loses track (on embedded 04 at
-full speed on 2 loaded cores: 30 frames RECENTLY_LOST near frame 215 and a second map; paced, none).
+left between frames, and a stream fed faster than local mapping keeps up can lose track (measured here
+only with a poor 11,085-word probe vocabulary; the losses on 04 there came from the vocabulary, see
+docs/BASELINES.md).
 `pace="idle"` (default) feeds the next frame once ORB-SLAM3's own threads have been idle for
 `idle_ms` (their CPU time, read from the process, grows by less than a tenth of a core), at most
 `max_wait_s` after the last frame: the pace the system needs on whatever machine runs it. `pace=1.0` feeds no faster than the

@@ -283,15 +283,12 @@ def _collect_diagnostics(runs: list[CellRun], host) -> None:
         return
     try:
         diags = host.diagnostics()
-    except (ModelCallError, WorkerFailure) as e:
-        for r in runs:
-            if r.n_steps:
-                r.rec.diagnostics = {"error": _failure_text(e)}
-        return
     except Exception as e:  # nothing about diagnostics may stop the grid
+        text = (_failure_text(e) if isinstance(e, (ModelCallError, WorkerFailure))
+                else f"diagnostics could not be read: {error_text(e)}")
         for r in runs:
             if r.n_steps:
-                r.rec.diagnostics = {"error": f"diagnostics could not be read: {error_text(e)}"}
+                r.rec.diagnostics = {"error": text}
         return
     for r, d in zip(runs, diags):
         if r.n_steps and d is not None:
