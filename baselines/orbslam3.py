@@ -381,10 +381,19 @@ _WORLD_MOVES = ("Loop detected", "Merge detected", "Updating map", "Map updated"
 
 
 def _stdout_to_log(path: Path):
-    """Point this process's file descriptor 1 at `path` (native code writes there directly); a reader of it."""
+    """Point this process's file descriptor 1 at a log (native code writes there directly); a reader of it.
+
+    In a viobench worker the log is the host's (`viobench.worker_output`: `$VIOBENCH_WORKER_LOG_FD`), so the
+    last lines before a native crash reach the failed record; elsewhere it is `path`."""
     import sys
 
+    from viobench.worker_output import LOG_FD_ENV
+
     sys.stdout.flush()
+    if os.environ.get(LOG_FD_ENV):
+        fd = int(os.environ[LOG_FD_ENV])
+        os.dup2(fd, 1)
+        return open(f"/proc/self/fd/{fd}", "rb")  # a description of its own: its own read offset
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
     os.dup2(fd, 1)
     os.close(fd)

@@ -17,16 +17,23 @@ Per frame (`ProposedVio.step`):
    rotation vector; the fused estimate is the sample mean (translation mean, rotation
    `viobench.ukf_ops.rotation_mean`), its covariance diag(epistemic variance over the samples + aleatoric
    exp(s)/3). The inertial branch's auxiliary head (adaptive fusion only) gives the same for the IMU alone.
-3. UKF (`viobench.ukf.UnscentedKalmanFilter`, 6-d state x = the camera-0 relative motion of the current
-   frame interval, translation + rotation vector, rotation handled by `RotationStateOps`):
-   - predict: driven by the inertial branch's estimate u, f(x, u) = u, with process noise Q = its
-     covariance (aleatoric + epistemic) x `q_scale`. Without an inertial estimate (vision-only; the
-     concatenation variants, which have no separate inertial head; a window with no valid IMU sample) the
-     prediction is constant velocity, f(x) = x, with Q = diag(`cv_q_trans`^2 x 3, `cv_q_rot`^2 x 3).
-   - update: measurement g(x) = x against the fused estimate z with measurement noise R = its covariance
-     (aleatoric + epistemic) x `r_scale`.
+3. UKF (`viobench.ukf.UnscentedKalmanFilter`), config `process`:
+   - `"imu"` (default for the variants with an IMU; Algorithm 1's x_t^- = f_process(x_{t-1}, u_{t-1})
+     with u the IMU): the 18-d state of `viobench.baselines.imu_state` (this frame interval's motion as a
+     stochastic clone, velocity, gravity, gyro and accel biases), predicted by integrating the IMU
+     window, updated by the fused network estimate z (camera-0 relative pose) with R = its covariance
+     (aleatoric + epistemic) x `r_scale`. The velocity and the biases carry memory across frames, so the
+     filter averages the network's frame-to-frame noise, and rotation comes mostly from the gyro. A
+     measurement whose squared Mahalanobis distance exceeds `gate` (default None: no gate) is skipped.
+     Needs `T_cam0_imu` in the sequence's calibration.
+   - `"branch"` (the only choice for `proposed-vision-only`): a 6-d state x = the camera-0 relative
+     motion of the current frame interval, translation + rotation vector (`RotationStateOps`); predict
+     driven by the inertial branch's estimate u, f(x, u) = u, with Q = its covariance x `q_scale`;
+     without an inertial estimate (vision-only; the concatenation variants, which have no separate
+     inertial head; a window with no valid IMU sample) constant velocity, f(x) = x, with
+     Q = diag(`cv_q_trans`^2 x 3, `cv_q_rot`^2 x 3); update g(x) = x against z with R as above.
    - omitted frames (`image_valid` = 0), and the frame right after one (no valid pair): predict only.
-   The reported estimate is the filter's mean and covariance.
+   The reported estimate is the filter's camera-0 relative pose and its covariance.
 
 `requires=("imu",)` for the IMU variants; `proposed-vision-only` requires nothing and ignores the IMU.
 This module imports no torch at import time (`viobench.baselines` must stay torch-free); torch loads when a
@@ -42,26 +49,47 @@ from viobench.model_api import Estimate, SequenceInfo, register_model
 
 PROPOSED_MODELS = {k: v[1] for k, v in LEARNED_MODELS.items() if v[0] == "proposed"}
 _VAR_FLOOR = (1e-6, 1e-8)  # m^2, rad^2
+IMU_R_SCALE = 8.0  # process="imu": the network's covariance x 8 (its errors are correlated from frame to frame)
 
 
 class ProposedVio:
     """The proposed network + UKF. Config: `model` (registered name), `weights` (path; default the weights
-    lookup), `mc_samples` (None: the trained config's), `q_scale`, `r_scale` (1.0), `cv_q_trans` (0.5 m),
-    `cv_q_rot` (0.02 rad), UKF `alpha` (1e-3), `beta` (2), `gamma` (1), `device` ("cpu"), `threads`
-    (torch threads, default 1 so that parallel cells do not oversubscribe the cores; 0 leaves torch's
-    setting)."""
+    lookup), `mc_samples` (None: the trained config's), `process` ("imu" or "branch"; None: "imu" where
+    the variant uses the IMU), `r_scale` (None: 8.0 for "imu", 1.0 for "branch"), `gate` (None), the IMU
+    state's noise densities (`acc_noise` 1.0 m/s^2/sqrt(s), the others `ImuNoise`'s defaults), for
+    "branch" `q_scale` (1.0), `cv_q_trans` (0.5 m), `cv_q_rot` (0.02 rad); UKF `alpha` (1e-3), `beta` (2),
+    `gamma` (1), `device` ("cpu"), `threads` (torch threads, default 1 so that parallel cells do not
+    oversubscribe the cores; 0 leaves torch's setting)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
-                 q_scale: float = 1.0, r_scale: float = 1.0, cv_q_trans: float = 0.5, cv_q_rot: float = 0.02,
+                 process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
+                 gate: float | None = None, cv_q_trans: float = 0.5, cv_q_rot: float = 0.02,
+                 acc_noise: float = 1.0, gyro_noise: float = 0.003, acc_bias_walk: float = 1e-3,
+                 gyro_bias_walk: float = 1e-5, gravity_walk: float = 0.01, dropout_q_scale: float = 25.0,
                  alpha: float = 1e-3, beta: float = 2.0, gamma: float = 1.0, device: str = "cpu",
                  threads: int | None = 1):
+        from viobench.baselines.imu_state import ImuNoise
+
         if model not in PROPOSED_MODELS:
             raise ValueError(f"unknown proposed variant {model!r}; one of {sorted(PROPOSED_MODELS)}")
         if mc_samples is not None and int(mc_samples) < 1:
             raise ValueError("mc_samples must be >= 1")
+        vision_only = PROPOSED_MODELS[model] == "vision_only"
+        if process is None:
+            process = "branch" if vision_only else "imu"
+        if process not in ("imu", "branch"):
+            raise ValueError(f"process must be 'imu' or 'branch', not {process!r}")
+        if process == "imu" and vision_only:
+            raise ValueError(f"{model} ignores the IMU, so its filter cannot be process='imu'; use 'branch'")
+        self.process = process
+        self.gate = None if gate is None else float(gate)
+        self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
+                              float(gravity_walk), float(dropout_q_scale))
         self.model_name = model
         self.weights_path = find_weights(model, weights)  # raises, naming the training command
         self.mc_samples = None if mc_samples is None else int(mc_samples)
+        if r_scale is None:  # chosen on the validation tails of 05 and 06 (docs/models/proposed.md)
+            r_scale = IMU_R_SCALE if process == "imu" else 1.0
         self.q_scale, self.r_scale = float(q_scale), float(r_scale)
         self.cv_q = np.array([float(cv_q_trans) ** 2] * 3 + [float(cv_q_rot) ** 2] * 3)
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
@@ -92,15 +120,29 @@ class ProposedVio:
         self.n = self.mc_samples or int(self.cfg.mc_samples)
         self.size = (int(self.cfg.image_width), int(self.cfg.image_height))
         torch.manual_seed(int(seed))  # dropout masks: reproducible per episode seed
-        self.ops = RotationStateOps(6, rotvec_blocks=[3])
-        self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
-        P0 = np.diag([1.0] * 3 + [0.01] * 3)
-        self.ukf = UnscentedKalmanFilter(6, 6, self._fx, self._hx, self.points, np.zeros(6), P0, np.diag(self.cv_q),
-                                         np.eye(6) * 1e-2, residual_x=self.ops.residual, mean_x=self.ops.mean,
-                                         add_x=self.ops.add, residual_z=self.ops.residual, mean_z=self.ops.mean)
+        self.filter = self.ukf = None
+        if self.process == "imu":
+            from viobench.baselines.imu_state import N, ImuStateFilter
+            from viobench.baselines.inertial import require_calibration
+
+            try:
+                frames = require_calibration(info, f"{self.model_name} (process='imu')")
+            except ValueError as e:
+                raise ValueError(f"{e}; or run it with --config process=branch (the per-frame filter, which needs "
+                                 "no calibration)") from None
+            self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise)
+        else:
+            self.ops = RotationStateOps(6, rotvec_blocks=[3])
+            self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
+            P0 = np.diag([1.0] * 3 + [0.01] * 3)
+            self.ukf = UnscentedKalmanFilter(6, 6, self._fx, self._hx, self.points, np.zeros(6), P0,
+                                             np.diag(self.cv_q), np.eye(6) * 1e-2, residual_x=self.ops.residual,
+                                             mean_x=self.ops.mean, add_x=self.ops.add,
+                                             residual_z=self.ops.residual, mean_z=self.ops.mean)
         self.prev: np.ndarray | None = None  # the previous frame, resized, or None when it was omitted
         self.started = False
-        self.n_updates = self.n_predict_only = self.n_cv_predict = 0
+        self.t_prev: float | None = None
+        self.n_updates = self.n_predict_only = self.n_cv_predict = self.n_gated = 0
         self.last: dict = {}
 
     # ----------------------------------------------------------------- UKF models
@@ -134,8 +176,9 @@ class ProposedVio:
         var[3:] = np.maximum(var[3:], _VAR_FLOOR[1])
         return np.r_[mt, mr], var, epi
 
-    def _network(self, pair: np.ndarray | None, imu: np.ndarray, mask: np.ndarray):
-        """(fused mean, var, epistemic var) or None, the same for the inertial branch or None."""
+    def _network(self, pair: np.ndarray | None, imu: np.ndarray, mask: np.ndarray, inertial_branch: bool = True):
+        """(fused mean, var, epistemic var) or None, the same for the inertial branch or None (also when
+        `inertial_branch` is False)."""
         import torch
 
         net, n = self.net, self.n
@@ -147,7 +190,7 @@ class ProposedVio:
                     m.train()
             try:
                 fused = inertial = None
-                has_imu = self.cfg.uses_imu and float(mask.sum()) > 0
+                has_imu = inertial_branch and self.cfg.uses_imu and float(mask.sum()) > 0
                 if pair is not None:
                     out = net(torch.from_numpy(pair)[None], imu_t, mask_t, repeat=n)
                     fused = self._summarise(out["translation"], out["rotation"], out["s_t"], out["s_r"])
@@ -166,11 +209,16 @@ class ProposedVio:
     def step(self, obs: dict) -> Estimate:
         valid = int(obs.get("image_valid", 1)) == 1
         img = prepare_image(obs["image"], self.size) if valid else None
+        t = float(obs["t"])
         if not self.started:  # the episode's first frame: no motion to estimate
             self.started = True
-            self.prev = img
+            self.prev, self.t_prev = img, t
             return Estimate(np.zeros(6), np.eye(6) * 1e-6)
+        t0, self.t_prev = self.t_prev, t
         pair = None if (img is None or self.prev is None) else np.stack([self.prev, img])
+        self.prev = img
+        if self.filter is not None:
+            return self._step_imu(obs, pair, t0, t)
         fused, inertial = self._network(pair, obs["imu"], obs["imu_mask"])
         if inertial is not None:
             u, Q = inertial[0], np.diag(inertial[1] * self.q_scale)
@@ -184,9 +232,44 @@ class ProposedVio:
         else:
             self.ukf.update(None)
             self.n_predict_only += 1
-        self.prev = img
         self.last = {"fused": fused, "inertial": inertial}
         return Estimate(self.ukf.x.copy(), self.ukf.P.copy())
+
+    def _step_imu(self, obs: dict, pair: np.ndarray | None, t0: float, t: float) -> Estimate:
+        """process='imu': the IMU predicts the 18-d state, the fused network estimate updates it."""
+        from viobench.ukf import UKFNumericalError
+
+        f = self.filter
+        fused = None if pair is None else self._network(pair, obs["imu"], obs["imu_mask"], inertial_branch=False)[0]
+        try:
+            f.predict(obs, t0, t)
+            zp, Pz = f.output()
+            if fused is None:
+                f.skip()
+                self.n_predict_only += 1
+            else:
+                R = np.diag(fused[1] * self.r_scale)
+                if self.gate is not None and f.mahalanobis2(fused[0], R, zp, Pz) > self.gate:
+                    f.skip()
+                    self.n_gated += 1
+                else:
+                    f.update(fused[0], R)
+                    self.n_updates += 1
+                    zp, Pz = f.output()
+        except UKFNumericalError as e:
+            raise RuntimeError(f"UKF numerical failure at frame {int(obs['index'])} ({e})") from e
+        self.last = {"fused": fused, "inertial": None}
+        return Estimate(zp, Pz)
+
+    def diagnostics(self) -> dict:
+        """What the filter did in this episode (stored in the record's `diagnostics`)."""
+        d = {"filter": self.process, "mc_samples": self.n, "updates": self.n_updates,
+             "predict_only": self.n_predict_only, "gated": self.n_gated}
+        if self.filter is not None:
+            d["imu_windows_empty"] = self.filter.n_no_imu
+        else:
+            d["constant_velocity_predictions"] = self.n_cv_predict
+        return d
 
 
 def _factory(name: str):

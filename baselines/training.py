@@ -340,9 +340,11 @@ def _log(msg: str, log_path: Path | None) -> None:
 def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = None, *, config: dict | None = None,
           dataset: str = "embedded", root: str | None = None, device: str = "auto", resume: bool = False,
           epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
-          progress: bool = True, install: bool = True, threads: int | None = 1) -> dict:
+          sequences: list[str] | None = None, progress: bool = True, install: bool = True,
+          threads: int | None = 1) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
+    `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
     `max_steps` stops after that many optimiser steps in total (tests; the checkpoint then allows resuming).
     `threads`: torch.set_num_threads (default 1; None leaves it)."""
     import torch
@@ -353,7 +355,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         if recipe not in RECIPES:
             raise ValueError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
         recipe = RECIPES[recipe]
-    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption)
+    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences)
     from viobench.data.embedded import SPLITS
 
     leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))

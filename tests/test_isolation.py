@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -48,6 +49,29 @@ class Sleeper(Fine):
 class Segfault(Fine):
     def step(self, obs):
         if int(obs["index"]) == 2:
+            os.kill(os.getpid(), signal.SIGSEGV)
+        return STEP
+
+
+class LoudSegfault(Fine):
+    """Says something on stderr and in the worker's log file (as ORB-SLAM3's redirected std::cout), then dies."""
+
+    def step(self, obs):
+        if int(obs["index"]) == 2:
+            sys.stderr.write("about to fail: stderr-marker\n")
+            sys.stderr.flush()
+            os.write(int(os.environ["VIOBENCH_WORKER_LOG_FD"]), b"native says: log-marker\n")
+            os.kill(os.getpid(), signal.SIGABRT)
+        return STEP
+
+
+class CrashOnce(Fine):
+    """Dies at frame 2 the first time it runs (a marker file remembers), then runs through."""
+
+    def step(self, obs):
+        mark = Path(os.environ[MARK_DIR], "crashed")
+        if int(obs["index"]) == 2 and not mark.exists():
+            mark.touch()
             os.kill(os.getpid(), signal.SIGSEGV)
         return STEP
 
@@ -99,7 +123,8 @@ class Snoop(Fine):
             raise RuntimeError("found " + "; ".join(sorted(set(found))[:5]))
 
 
-NAMES = {"t-straight": Straight, "t-still": Still, "t-fine": Fine, "t-sleep": Sleeper, "t-segv": Segfault, "t-huge": Huge, "t-hog": Hog, "t-snoop": Snoop}
+NAMES = {"t-straight": Straight, "t-still": Still, "t-fine": Fine, "t-sleep": Sleeper, "t-segv": Segfault,
+         "t-loud": LoudSegfault, "t-once": CrashOnce, "t-huge": Huge, "t-hog": Hog, "t-snoop": Snoop}
 
 
 @pytest.fixture(autouse=True)
@@ -148,6 +173,33 @@ def test_segfault_and_overflow_are_failures_and_the_grid_goes_on(tmp_path):
     assert huge.reason == "the composed trajectory leaves +-1e+09 m at frame 1"
     assert (tmp_path / huge.files["kitti"]).read_text().count("\n") == 1  # the plausible part, for a look
     assert by["t-fine"].ok
+
+
+def test_a_crash_names_the_workers_last_output(tmp_path, capfd):
+    (rec,) = run_grid(grid(["t-loud"]), tmp_path, progress=False).records
+    assert rec.status["error_type"] == "WorkerCrashed" and rec.status["frame"] == 2
+    assert rec.reason.startswith("the model's worker process was killed by SIGABRT during model.step at frame 2; ")
+    assert "stderr: about to fail: stderr-marker" in rec.reason and "log: native says: log-marker" in rec.reason
+    assert "stderr-marker" in capfd.readouterr().err  # the worker's stderr still reaches the runner's
+    leftovers = [p for p in Path(tempfile.gettempdir()).glob("viobench-worker-log-*")]
+    assert leftovers == []  # the log file is unlinked from the start
+
+
+def test_retry_crashes_reruns_a_crashed_cell_and_says_so(tmp_path, monkeypatch):
+    monkeypatch.setenv(MARK_DIR, str(tmp_path))
+    (rec,) = run_grid(grid(["t-once"]), tmp_path / "a", progress=False, retry_crashes=1).records
+    assert rec.ok and rec.status["attempts"] == 2
+    assert len(rec.status["earlier_failures"]) == 1 and "killed by SIGSEGV" in rec.status["earlier_failures"][0]
+    (rec,) = run_grid(grid(["t-segv"]), tmp_path / "b", progress=False, retry_crashes=2).records
+    assert not rec.ok and rec.status["attempts"] == 3 and len(rec.status["earlier_failures"]) == 2
+    (rec,) = run_grid(grid(["t-fine"]), tmp_path / "c", progress=False, retry_crashes=2).records
+    assert rec.ok and "attempts" not in rec.status  # nothing to retry, nothing said
+    (rec,) = run_grid(grid(["t-huge"]), tmp_path / "d", progress=False, retry_crashes=2).records
+    assert not rec.ok and "attempts" not in rec.status  # only a crash is retried, not a bad trajectory
+    from viobench.results import read_record
+
+    stored = read_record(next((tmp_path / "b" / "records").glob("*.json")))
+    assert stored.status["attempts"] == 3  # and it survives the store
 
 
 @pytest.mark.parametrize("model", ["t-straight", "t-still"])

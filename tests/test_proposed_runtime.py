@@ -17,6 +17,7 @@ from viobench.baselines import training as T
 from viobench.runner import make_cells, run_cell
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
+RAW = Path(__file__).parent / "data" / "raw"  # the raw calibration of 06's day: T_cam0_imu
 TINY = {"image_height": 32, "image_width": 96}
 
 
@@ -35,18 +36,18 @@ def weights(tmp_path_factory):
 
 
 def _cell(model, cfg, corruption="none", frames=(0, 20)):
-    return make_cells([model], [corruption], sequences=["06"], dataset="kitti", root=str(MINI), model_config=cfg,
-                      frames=frames, progress=False)[0]
+    return make_cells([model], [corruption], sequences=["06"], dataset="kitti", root=str(MINI), raw_root=str(RAW),
+                      model_config=cfg, frames=frames, progress=False)[0]
 
 
-def _episode(model_name, cfg, corruption="none", stop=20):
+def _episode(model_name, cfg, corruption="none", stop=20, raw=True):
     from viobench.baselines.episode import run_episode
 
     from viobench.data.odometry import load_sequence
     from viobench.env import make_kitti_env
     from viobench.registry import create_model
 
-    env = make_kitti_env(load_sequence(MINI, "06"), corruption=corruption, seed=3)
+    env = make_kitti_env(load_sequence(MINI, "06", raw_root=RAW if raw else None), corruption=corruption, seed=3)
     model = create_model(model_name, **cfg)
     base, _ = run_episode(model, env, 0, stop, seed=3)
     return base, model
@@ -60,7 +61,7 @@ def test_runs_through_run_cell(weights):
 
 
 def test_trajectory_and_filter_covariance(weights):
-    base, model = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 4})
+    base, model = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 4, "process": "branch"})
     est, covs = base.estimated_poses(), base.estimated_covariances()
     assert est.shape == (20, 4, 4) and np.isfinite(est).all()
     assert np.isfinite(covs[1:]).all() and (np.linalg.eigvalsh(covs[1:]) > 0).all()
@@ -68,11 +69,38 @@ def test_trajectory_and_filter_covariance(weights):
     np.testing.assert_allclose(covs[-1], model.ukf.P)  # the reported covariance is the filter's
 
 
+def test_imu_process_is_the_default_and_has_memory(weights):
+    """process='imu': the IMU state's velocity carries over, so the output is not the network's alone."""
+    base, model = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2})
+    assert model.process == "imu" and model.filter is not None and model.n_updates == 19
+    est, covs = base.estimated_relative(), base.estimated_covariances()
+    assert np.isfinite(est).all() and (np.linalg.eigvalsh(covs[1:]) > 0).all()
+    np.testing.assert_allclose(covs[-1], model.filter.output()[1])  # the reported covariance is the filter's
+    assert abs(float(model.filter.ukf.x[6])) > 0.1  # a velocity state, learned from the updates
+    assert not np.allclose(est[-1], model.last["fused"][0], atol=1e-6)  # filtered, not the network's pose
+
+
+def test_imu_process_needs_the_calibration(weights):
+    with pytest.raises(ValueError, match="T_cam0_imu"):
+        _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2}, stop=3, raw=False)
+    _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2, "process": "branch"}, stop=3,
+             raw=False)  # the per-frame filter needs no calibration
+    with pytest.raises(ValueError, match="process"):
+        _episode("proposed-vision-only", {"weights": str(weights["proposed-vision-only"]), "process": "imu"}, stop=2)
+    with pytest.raises(ValueError, match="process"):
+        _episode("proposed", {"weights": str(weights["proposed"]), "process": "kalman"}, stop=2)
+
+
+def test_imu_process_gate_skips_outliers(weights):
+    _, model = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2, "gate": 0.0}, stop=6)
+    assert model.n_gated == 5 and model.n_updates == 0  # a zero gate rejects every measurement
+
+
 def test_mc_dropout_gives_epistemic_variance(weights):
-    _, m8 = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 8}, stop=3)
+    _, m8 = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 8, "process": "branch"}, stop=3)
     fused_epi, inertial_epi = m8.last["fused"][2], m8.last["inertial"][2]
     assert (fused_epi > 0).all() and (inertial_epi > 0).all()
-    _, m1 = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 1}, stop=3)
+    _, m1 = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 1, "process": "branch"}, stop=3)
     assert (m1.last["fused"][2] == 0).all()
 
 
@@ -99,7 +127,7 @@ def test_vision_only_and_concat_use_constant_velocity(weights):
                      stop=6)
     assert vo.n_cv_predict == 5 and vo.n_updates == 5
     _, sf = _episode("proposed-standard-fusion", {"weights": str(weights["proposed-standard-fusion"]),
-                                                  "mc_samples": 2}, stop=6)
+                                                  "mc_samples": 2, "process": "branch"}, stop=6)
     assert sf.n_cv_predict == 5
 
 

@@ -175,3 +175,24 @@ def test_untrained_model_names_the_training_command(tmp_path):
     assert T.find_weights("deepvo", path) == path
     T.install_weights(path, "deepvo")
     assert T.find_weights("deepvo") == tmp_path / "weights" / "deepvo.pt"
+
+
+def test_train_cli_on_a_real_kitti_root_end_to_end(tmp_path, capsys):
+    """`viobench train --dataset kitti --root R` on the 51 real frames: weights out, and they run."""
+    from viobench.cli import main
+
+    from viobench.runner import make_cells, run_cell
+
+    out = tmp_path / "run"
+    assert main(["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "06",
+                 "--epochs", "1", "--out", str(out), "--no-install", "--quiet"]) == 0
+    assert "weights:" in capsys.readouterr().out and (out / "proposed.pt").is_file()
+    cell = make_cells(["proposed"], ["none"], sequences=["06"], dataset="kitti", root=str(MINI),
+                      raw_root=str(MINI.parent / "raw"), model_config={"weights": str(out / "proposed.pt"),
+                                                                       "mc_samples": 2},
+                      frames=(0, 10), progress=False)[0]
+    rec = run_cell(cell, isolation="none")
+    assert rec.ok, rec.status
+    assert main(["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "04",
+                 "--out", str(tmp_path / "x"), "--no-install", "--quiet"]) == 2
+    assert "test split" in capsys.readouterr().err  # never trained on

@@ -3,7 +3,7 @@
     viobench run --model M[,M2] [--corruption C[,C2...]] [--severity S[,S2]] [--sequences 04,07,10]
                  [--seeds 0,1,2] [--dataset embedded|kitti] [--root R] [--raw-root RAW] [--results DIR]
                  [--jobs N] [--frames START:STOP] [--config KEY=VALUE ...] [--alignment se3]
-                 [--trajectory-plot] [--retry-failed] [--quiet] [--batch N]
+                 [--trajectory-plot] [--retry-failed] [--retry-crashes N] [--quiet] [--batch N]
                  [--time-limit S] [--step-time-limit S] [--memory-limit MB] [--isolation process|none]
                  [--no-wait] [--executor local|ray] [--ray-address auto|ray://host:port]
     viobench list models | corruptions | sequences [--root R]
@@ -108,6 +108,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    if args.retry_crashes < 0:
+        raise ValueError(f"--retry-crashes must be >= 0, got {args.retry_crashes}")
     if args.executor == "ray":
         from viobench.ray_executor import RayNotInstalled
 
@@ -166,7 +168,7 @@ def _run(args: argparse.Namespace) -> int:
                        progress=not args.quiet, announce=announce)
     summary = run_grid(cells, out, executor, progress=not args.quiet, plot=args.trajectory_plot,
                        retry_failed=args.retry_failed, batch=args.batch, limits=limits, isolation=args.isolation,
-                       wait=not args.no_wait)
+                       wait=not args.no_wait, retry_crashes=args.retry_crashes)
     for p in summary.problems:
         print(f"warning: {p}", file=sys.stderr)
     if summary.skipped:
@@ -270,6 +272,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--trajectory-plot", action="store_true",
                    help="also write plots/<cell>.png: top view (x-z) of ground truth vs the estimate")
     p.add_argument("--retry-failed", action="store_true", help="rerun cells whose stored record failed")
+    p.add_argument("--retry-crashes", type=int, default=0, metavar="N",
+                   help="rerun a cell whose model process was killed by a signal (a native crash) up to N more "
+                        "times (default 0); the record keeps the attempts and the crashes' reasons in its status")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: this machine's processes (--jobs); ray: one Ray task per cell, on a local Ray "

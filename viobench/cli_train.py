@@ -3,7 +3,7 @@ on the test split, write the ablation table). See docs/TRAINING.md.
 
     viobench train --model M [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
-                   [--threads N] [--no-install] [--quiet]
+                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--no-install] [--quiet]
     viobench ablation [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
                       [--device auto|cpu|cuda] [--threads N] [--out DIR] [--train-out DIR]
                       [--sequences 04,07,10] [--frames START:STOP] [--jobs N] [--quiet]
@@ -22,12 +22,17 @@ def _recipe_choices() -> list[str]:
     return ["cpu", "paper"]
 
 
+def _names(text: str | None) -> list[str] | None:
+    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
+
+
 def _train(args: argparse.Namespace) -> int:
     from viobench.baselines import training as T
 
     summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
-                      progress=not args.quiet, install=not args.no_install, threads=args.threads or None)
+                      sequences=_names(args.sequences), max_steps=args.max_steps, progress=not args.quiet,
+                      install=not args.no_install, threads=args.threads or None)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -93,6 +98,11 @@ def add_parser(subparsers) -> None:
                         "proposed-vision-only, deepvo, selectfusion-soft or selectfusion-hard")
     _add_shared(p, "training the model")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--sequences", default=None,
+                   help="training sequences, comma-separated (default: the recipe's, the paper's training split "
+                        "00,01,02,05,06,08,09); the test split is refused")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimiser steps (a quick check; --resume continues)")
     p.add_argument("--out", default=None, help="run folder (default: ~/.cache/viobench/runs/<model>)")
     p.add_argument("--train-corruption", default=None,
                    help="comma-separated corruption strings, one drawn per training sample "

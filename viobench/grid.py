@@ -168,7 +168,8 @@ class GridSummary:
 def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None = None, *, progress: bool = True,
              plot: bool = False, retry_failed: bool = False,
              on_record: Callable[[ResultRecord], None] | None = None, batch: int = 1,
-             limits: Limits | None = None, isolation: str = "process", wait: bool = True) -> GridSummary:
+             limits: Limits | None = None, isolation: str = "process", wait: bool = True,
+             retry_crashes: int = 0) -> GridSummary:
     """Run every cell not yet stored under `out`; the driver alone writes the store.
 
     A rerun skips stored cells (failed ones too, unless `retry_failed`), so an interrupted grid resumes
@@ -178,6 +179,7 @@ def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None =
     so no cell is computed twice. `batch` > 1 steps up to that many cells of one batch-capable model
     together (`viobench.tasks`); the records are those of batch 1. `limits` bound each cell's model process
     (`viobench.worker.Limits`); `isolation="none"` runs models in this process (debugging only).
+    `retry_crashes` reruns a cell whose worker was killed by a signal, up to that many times (`viobench.tasks`).
     """
     from tqdm import tqdm
 
@@ -199,7 +201,8 @@ def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None =
                        dynamic_ncols=True, file=sys.stderr)
             n_failed = 0
             try:
-                tasks = make_tasks(todo, batch, plot=plot, limits=limits, isolation=isolation)
+                tasks = make_tasks(todo, batch, plot=plot, limits=limits, isolation=isolation,
+                                   retry_crashes=retry_crashes)
                 for rec in executor.run(tasks):
                     write_artifacts(out, rec)
                     store.add(rec)

@@ -22,7 +22,8 @@ Schema (version 1; every key but `diagnostics` is always present, `null` where t
     timing           {ms_per_frame (model.step only), env_ms_per_frame (env.step incl. corruptions),
                       reset_ms (model.reset), score_s, wall_s (the whole cell), frames (steps run),
                       peak_mem_mb, peak_mem_method}
-    status           {state: "ok" | "failed", reason, frame, error_type}
+    status           {state: "ok" | "failed", reason, frame, error_type}; after retried native crashes
+                     (`--retry-crashes`) also attempts and earlier_failures
     versions         {viobench, git_commit ("unknown" outside a git checkout), python, numpy}
     files            {kitti, tum, plot}: paths relative to the output folder, null when not written
     created          UTC time, ISO 8601

@@ -167,17 +167,17 @@ def drive(runs: list[CellRun], host) -> None:
     B = len(runs)
     active = [True] * B
 
-    def fail_active(text: str, error_type: str | None, frames: list) -> None:
+    def fail_active(text: str, error_type: str | None, frames: list, detail: str = "") -> None:
         for i, r in enumerate(runs):
             if active[i]:
                 at = "" if frames[i] is None else f" at frame {frames[i]}"
-                r.fail(CellFailure(f"{text}{at}", frames[i], error_type))
+                r.fail(CellFailure(f"{text}{at}{detail}", frames[i], error_type))
                 active[i] = False
 
     try:
         dt = host.reset([r.info for r in runs], [r.cell.seed for r in runs])
     except (ModelCallError, WorkerFailure) as e:
-        return fail_active(_failure_text(e), e.error_type, [None] * B)
+        return fail_active(_failure_text(e), e.error_type, [None] * B, getattr(e, "detail", ""))
     for r in runs:
         r.rec.timing["reset_ms"] = dt / B * 1e3
     perf = time.perf_counter
@@ -186,7 +186,7 @@ def drive(runs: list[CellRun], host) -> None:
         try:
             res = host.step([r.obs if active[i] else None for i, r in enumerate(runs)])
         except (ModelCallError, WorkerFailure) as e:
-            return fail_active(_failure_text(e), e.error_type, frames)
+            return fail_active(_failure_text(e), e.error_type, frames, getattr(e, "detail", ""))
         except TypeError as e:  # the observation could not be laid out for the worker
             return fail_active(f"env observation could not be sent: {e}", "BadObservation", frames)
         n_active = sum(active)
@@ -251,7 +251,7 @@ def _host_group(runs: list[CellRun], isolation: str, limits: Limits | None, mode
             ready = host.start()
         except WorkerFailure as e:
             for r in runs:
-                r.fail(CellFailure(e.text, None, e.error_type))
+                r.fail(CellFailure(e.text + e.detail, None, e.error_type))
             return
         except Exception as e:
             for r in runs:

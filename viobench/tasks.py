@@ -7,6 +7,11 @@ that share its configuration and env settings (stereo, image size, IMU window) i
 `batch` cells (different sequences, seeds, corruptions and severities); every other cell stays a `CellTask`.
 How a batch is stepped is `viobench.runner`'s (`run_cells`): cells whose observations differ in shape get
 separate model instances, a finished slot gets None, and records equal batch size 1's but for timing.
+
+`retry_crashes` (a `CellTask`'s, `viobench run --retry-crashes N`): a cell whose worker process was killed
+by a signal (`WorkerCrashed`, e.g. a native library's abort) is run again, up to N more times; the record
+kept is the last attempt's, with `status.attempts` and the reasons of the crashed ones in
+`status.earlier_failures`. For non-deterministic native systems (ORB-SLAM3's threads) that crash at random.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ class CellTask:
     plot: bool = False
     limits: Limits | None = None
     isolation: str = "process"
+    retry_crashes: int = 0
 
     @property
     def cells(self) -> tuple[Cell, ...]:
@@ -62,7 +68,17 @@ class BatchTask:
 
 def run_task(task) -> list[ResultRecord]:
     """Run a `CellTask` or a `BatchTask`: its records (one per cell), with their files as artifacts."""
-    return run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
+    records = run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
+    retries = int(getattr(task, "retry_crashes", 0) or 0) if isinstance(task, CellTask) else 0
+    earlier: list[str] = []
+    while retries > 0 and records[0].status.get("error_type") == "WorkerCrashed":
+        earlier.append(records[0].status["reason"])
+        retries -= 1
+        records = run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
+    if earlier:
+        records[0].status["attempts"] = len(earlier) + 1
+        records[0].status["earlier_failures"] = earlier
+    return records
 
 
 def task_failed_records(task, reason: str, error_type: str | None = None) -> list[ResultRecord]:
@@ -76,18 +92,22 @@ def _group_key(cell: Cell) -> tuple:
 
 
 def make_tasks(cells: Iterable[Cell], batch: int = 1, *, plot: bool = False, limits: Limits | None = None,
-               isolation: str = "process") -> list:
+               isolation: str = "process", retry_crashes: int = 0) -> list:
     """The tasks of a grid at batch size `batch`: `BatchTask`s of up to `batch` cells for batch-capable
-    models (grouped as in the module docstring, in the cells' order), `CellTask`s for the rest."""
+    models (grouped as in the module docstring, in the cells' order), `CellTask`s for the rest (with
+    `retry_crashes`; a batch is not retried)."""
     from viobench.registry import get_model_entry
 
     batch = int(batch)
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
+    if int(retry_crashes) < 0:
+        raise ValueError(f"retry_crashes must be >= 0, got {retry_crashes}")
     kw = {"plot": plot, "limits": limits, "isolation": isolation}
+    ckw = dict(kw, retry_crashes=int(retry_crashes))
     cells = list(cells)
     if batch == 1:
-        return [CellTask(c, **kw) for c in cells]
+        return [CellTask(c, **ckw) for c in cells]
     capable: dict[str, bool] = {}
     groups: dict[tuple, list[Cell]] = {}
     order: list[Any] = []  # a CellTask, or the key of a group at the place of its first cell
@@ -98,7 +118,7 @@ def make_tasks(cells: Iterable[Cell], batch: int = 1, *, plot: bool = False, lim
             except KeyError:
                 capable[c.model] = False
         if not capable[c.model]:
-            order.append(CellTask(c, **kw))
+            order.append(CellTask(c, **ckw))
             continue
         k = _group_key(c)
         if k not in groups:
@@ -113,5 +133,5 @@ def make_tasks(cells: Iterable[Cell], batch: int = 1, *, plot: bool = False, lim
         g = groups[item]
         for j in range(0, len(g), batch):
             chunk = tuple(g[j:j + batch])
-            out.append(CellTask(chunk[0], **kw) if len(chunk) == 1 else BatchTask(chunk, **kw))
+            out.append(CellTask(chunk[0], **ckw) if len(chunk) == 1 else BatchTask(chunk, **kw))
     return out

@@ -43,6 +43,7 @@ import numpy as np
 
 from viobench.memory import physical_memory_mb, rss_mb
 from viobench.model_host import ModelCallError, StepResult
+from viobench.worker_output import OutputTail
 
 ALIGN = 64
 POLL_S = 0.5  # how often a long call is checked for the memory limit and a dead worker
@@ -64,11 +65,11 @@ class Limits:
 
 
 class WorkerFailure(Exception):
-    """The worker process broke a limit or died; `text` reads before ' at frame k'."""
+    """The worker process broke a limit or died; `text` reads before ' at frame k', `detail` after it."""
 
-    def __init__(self, text: str, error_type: str):
-        super().__init__(text)
-        self.text, self.error_type = text, error_type
+    def __init__(self, text: str, error_type: str, detail: str = ""):
+        super().__init__(text + detail)
+        self.text, self.error_type, self.detail = text, error_type, detail
 
 
 @dataclass(frozen=True)
@@ -201,6 +202,7 @@ class ProcessHost:
         self._next_mem_check = 0.0
         self.startup_s: float | None = None
         self.ipc_s = 0.0
+        self._output: OutputTail | None = None
 
     # ------------------------------------------------------------ life
     def start(self) -> bool:
@@ -215,17 +217,20 @@ class ProcessHost:
             os.close(fd)
         self._views = self.layout.views(self._mm)
         parent, child = socket.socketpair()
+        self._output = OutputTail()
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "viobench.worker_main", str(child.fileno()), str(os.getpid())],
-                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True, close_fds=True,
-                env=dict(os.environ, VIOBENCH_WORKER="1"))
+                pass_fds=(child.fileno(), self._output.log_fd), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                start_new_session=True, close_fds=True, env=dict(os.environ, VIOBENCH_WORKER="1", **self._output.env()))
         except BaseException:
             os.unlink(path)
             parent.close()
+            self._output.close()
             raise
         finally:
             child.close()
+        self._output.attach(self.proc.stderr)
         self.conn = Connection(parent.detach())
         self._poller = select.poll()  # one poll object, not `conn.poll`'s new selector on every call
         self._poller.register(self.conn.fileno(), select.POLLIN | select.POLLHUP | select.POLLERR)
@@ -279,6 +284,8 @@ class ProcessHost:
             except BufferError:  # a view still alive: the mapping goes with the process
                 pass
             self._mm = None
+        if self._output is not None:
+            self._output.close()
 
     # ------------------------------------------------------------ calls
     def reset(self, infos: list, seeds: list[int]) -> float:
@@ -356,8 +363,11 @@ class ProcessHost:
         except subprocess.TimeoutExpired:
             self._kill()
             code = self.proc.returncode
+        said = self._output.text() if self._output is not None else ""
+        said = f"; its last output: {said}" if said else ""
         self._kill()
         if code is not None and code < 0:
             raise WorkerFailure(f"the model's worker process was killed by {_signal_name(code)} during {what}",
-                                "WorkerCrashed")
-        raise WorkerFailure(f"the model's worker process exited with status {code} during {what}", "WorkerExited")
+                                "WorkerCrashed", said)
+        raise WorkerFailure(f"the model's worker process exited with status {code} during {what}", "WorkerExited",
+                            said)

@@ -1,0 +1,138 @@
+"""The IMU-driven 18-d UKF shared by `ukf-vio` and `proposed`: the IMU predicts, a camera-0 relative pose updates.
+
+State (all in the IMU frame of the current frame after `predict`):
+
+    x = [dp (3), dr (3), v (3), g (3), b_g (3), b_a (3)]
+
+dp / dr: translation and rotation vector of T_i_prev_i_cur, the motion over the last frame interval (a
+stochastic clone: `predict` overwrites them, so their prior covariance comes from the sigma points of v,
+g and the biases); v: velocity; g: gravity (renormalised to 9.81 m/s^2); b_g, b_a: gyro / accel biases.
+
+predict (process model f): integrate the observation's IMU window (`viobench.baselines.inertial`, masked
+samples skipped) from v, g with the biases removed; with no valid sample in the window the last valid
+sample is held (constant acceleration and rate) and Q is inflated by `dropout_q_scale`.
+measurement model g: the camera-0 relative pose T_c0c1 = T_cam0_imu T_i0i1 inv(T_cam0_imu) of (dp, dr);
+rotation-vector mean / residual via `RotationStateOps`. The filter starts at the first window with IMU
+samples: g from the mean accelerometer reading, v = 0 with a 15 m/s standard deviation (the first update
+fixes it), biases 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from viobench.baselines.inertial import (
+    GRAVITY,
+    CameraImuFrames,
+    gravity_from_accel,
+    integrate,
+    pieces,
+    so3_exp,
+    so3_log,
+    window_samples,
+)
+
+from viobench.geometry import make_pose
+from viobench.ukf import SigmaPoints, UnscentedKalmanFilter
+from viobench.ukf_ops import RotationStateOps
+
+N = 18
+DP, DR, V, G, BG, BA = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18))
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Process noise densities of the IMU state (defaults: `ukf-vio`'s, tuned on the training split)."""
+
+    acc_noise: float = 0.2  # m/s^2/sqrt(s)
+    gyro_noise: float = 0.003  # rad/s/sqrt(s)
+    acc_bias_walk: float = 1e-3
+    gyro_bias_walk: float = 1e-5
+    gravity_walk: float = 0.01  # m/s^2/sqrt(s)
+    dropout_q_scale: float = 25.0  # Q inflation over a window without a valid IMU sample
+
+
+class ImuStateFilter:
+    """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
+
+    def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise()):
+        self.frames, self.points, self.noise = frames, points, noise
+        self.zops = RotationStateOps(6, rotvec_blocks=[3])
+        self.ukf: UnscentedKalmanFilter | None = None
+        self.last_sample = None
+        self.n_no_imu = 0
+
+    # -------------------------------------------------------------- models
+    def _fx(self, x, u):
+        R, p, v1, g1 = integrate(u, x[V], x[G], x[BG], x[BA])
+        out = x.copy()
+        out[DP] = p
+        out[DR] = so3_log(R)
+        out[V] = v1
+        out[G] = GRAVITY * g1 / max(np.linalg.norm(g1), 1e-6)
+        return out
+
+    def _hx(self, x):
+        T = self.frames.T_ci @ make_pose(so3_exp(x[DR]), x[DP]) @ self.frames.T_ic
+        return np.concatenate([T[:3, 3], so3_log(T[:3, :3])])
+
+    def _Q(self, dt: float, scale: float) -> np.ndarray:
+        n = self.noise
+        q = np.zeros(N)
+        q[DP] = (0.5 * n.acc_noise * dt ** 1.5) ** 2 * scale + 1e-6
+        q[DR] = n.gyro_noise ** 2 * dt * scale + 1e-8
+        q[V] = n.acc_noise ** 2 * dt * scale
+        q[G] = n.gravity_walk ** 2 * dt
+        q[BG] = n.gyro_bias_walk ** 2 * dt
+        q[BA] = n.acc_bias_walk ** 2 * dt
+        return np.diag(q)
+
+    def _init_filter(self, acc):
+        x0 = np.zeros(N)
+        x0[G] = gravity_from_accel(acc) if acc is not None and len(acc) else np.array([0.0, 0.0, -GRAVITY])
+        p0 = np.zeros(N)
+        p0[DP], p0[DR], p0[V], p0[G] = 1e-4, 1e-6, 15.0 ** 2, 0.05 ** 2
+        p0[BG], p0[BA] = 0.002 ** 2, 0.1 ** 2
+        self.ukf = UnscentedKalmanFilter(N, 6, self._fx, self._hx, self.points, x0, np.diag(p0), self._Q(0.1, 1.0),
+                                         np.eye(6) * 1e-2, residual_z=self.zops.residual, mean_z=self.zops.mean)
+
+    # -------------------------------------------------------------- steps
+    def predict(self, obs: dict, t0: float, t1: float) -> None:
+        """Propagate the state over [t0, t1] with the observation's IMU window."""
+        dt = max(t1 - t0, 1e-6)
+        ts, acc, gyro = window_samples(obs)
+        if self.ukf is None:
+            self._init_filter(acc)
+        scale = 1.0
+        if len(ts):
+            self.last_sample = (acc[-1].copy(), gyro[-1].copy())
+            segs = pieces(t0, t1, ts, acc, gyro)
+        else:
+            self.n_no_imu += 1
+            scale = self.noise.dropout_q_scale
+            if self.last_sample is None:
+                segs = [(dt, -self.ukf.x[G], np.zeros(3))]
+            else:
+                segs = [(dt, self.last_sample[0], self.last_sample[1])]
+        self.ukf.predict(segs, Q=self._Q(dt, scale))
+
+    def output(self) -> tuple[np.ndarray, np.ndarray]:
+        """The camera-0 relative pose of the current state and its unscented covariance."""
+        sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what="IMU-state output")
+        Z = np.array([self._hx(s) for s in sig])
+        m = self.zops.mean(Z, self.points.Wm)
+        d = np.array([self.zops.residual(z, m) for z in Z])
+        C = (d.T * self.points.Wc) @ d
+        return m, 0.5 * (C + C.T)
+
+    def mahalanobis2(self, z: np.ndarray, R: np.ndarray, zp: np.ndarray, Pz: np.ndarray) -> float:
+        """Squared Mahalanobis distance of a measurement z (covariance R) from the predicted (zp, Pz)."""
+        d = self.zops.residual(z, zp)
+        return float(d @ np.linalg.solve(Pz + R, d))
+
+    def update(self, z: np.ndarray, R: np.ndarray) -> None:
+        self.ukf.update(z, R=R)
+
+    def skip(self) -> None:
+        self.ukf.update(None)
