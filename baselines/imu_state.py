@@ -56,8 +56,9 @@ class ImuNoise:
 class ImuStateFilter:
     """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
 
-    def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise()):
-        self.frames, self.points, self.noise = frames, points, noise
+    def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise(),
+                 name: str = "IMU-state"):
+        self.frames, self.points, self.noise, self.name = frames, points, noise, name
         self.zops = RotationStateOps(6, rotvec_blocks=[3])
         self.ukf: UnscentedKalmanFilter | None = None
         self.last_sample = None
@@ -119,7 +120,7 @@ class ImuStateFilter:
 
     def output(self) -> tuple[np.ndarray, np.ndarray]:
         """The camera-0 relative pose of the current state and its unscented covariance."""
-        sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what="IMU-state output")
+        sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what=f"{self.name} output")
         Z = np.array([self._hx(s) for s in sig])
         m = self.zops.mean(Z, self.points.Wm)
         d = np.array([self.zops.residual(z, m) for z in Z])

@@ -130,7 +130,8 @@ class ProposedVio:
             except ValueError as e:
                 raise ValueError(f"{e}; or run it with --config process=branch (the per-frame filter, which needs "
                                  "no calibration)") from None
-            self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise)
+            self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise,
+                                         self.model_name)
         else:
             self.ops = RotationStateOps(6, rotvec_blocks=[3])
             self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
@@ -289,5 +290,8 @@ _DESCRIPTIONS = {
 }
 
 for _name, _variant in PROPOSED_MODELS.items():
+    # the IMU variants name their filter in the registry's defaults, so it is part of every cell's identity
+    # (records of the first release's per-frame filter, config {}, are never taken for this one's)
     register_model(_name, requires=() if _variant == "vision_only" else ("imu",),
-                   description=_DESCRIPTIONS[_name])(_factory(_name))
+                   description=_DESCRIPTIONS[_name],
+                   **({} if _variant == "vision_only" else {"process": "imu"}))(_factory(_name))

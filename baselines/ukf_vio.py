@@ -66,7 +66,7 @@ class UkfVio:
         if not info.stereo:
             raise ValueError("ukf-vio needs stereo observations (image_right); make the env with stereo=True")
         self.tracker = StereoTracker(info.K, info.baseline_m, **self.tracker_cfg)
-        self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise)
+        self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise, "ukf-vio")
         self.t_prev: float | None = None
         self.n_updates = self.n_skipped = self.n_gated = 0
 

@@ -76,6 +76,13 @@ class CrashOnce(Fine):
         return STEP
 
 
+class KillsItself(Fine):
+    def step(self, obs):
+        if int(obs["index"]) == 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return STEP
+
+
 class Huge(Fine):
     def step(self, obs):
         return np.array([0.0, 0.0, 1e308, 0.0, 0.0, 0.0])
@@ -124,7 +131,8 @@ class Snoop(Fine):
 
 
 NAMES = {"t-straight": Straight, "t-still": Still, "t-fine": Fine, "t-sleep": Sleeper, "t-segv": Segfault,
-         "t-loud": LoudSegfault, "t-once": CrashOnce, "t-huge": Huge, "t-hog": Hog, "t-snoop": Snoop}
+         "t-loud": LoudSegfault, "t-once": CrashOnce, "t-kill": KillsItself,
+         "t-huge": Huge, "t-hog": Hog, "t-snoop": Snoop}
 
 
 @pytest.fixture(autouse=True)
@@ -196,6 +204,8 @@ def test_retry_crashes_reruns_a_crashed_cell_and_says_so(tmp_path, monkeypatch):
     assert rec.ok and "attempts" not in rec.status  # nothing to retry, nothing said
     (rec,) = run_grid(grid(["t-huge"]), tmp_path / "d", progress=False, retry_crashes=2).records
     assert not rec.ok and "attempts" not in rec.status  # only a crash is retried, not a bad trajectory
+    (rec,) = run_grid(grid(["t-kill"]), tmp_path / "e", progress=False, retry_crashes=2).records
+    assert "killed by SIGKILL" in rec.reason and "attempts" not in rec.status  # the OOM killer's signal: not retried
     from viobench.results import read_record
 
     stored = read_record(next((tmp_path / "b" / "records").glob("*.json")))

@@ -196,3 +196,5 @@ def test_train_cli_on_a_real_kitti_root_end_to_end(tmp_path, capsys):
     assert main(["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "04",
                  "--out", str(tmp_path / "x"), "--no-install", "--quiet"]) == 2
     assert "test split" in capsys.readouterr().err  # never trained on
+    assert main(["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "06",
+                 "--max-steps", "0", "--out", str(tmp_path / "y"), "--no-install", "--quiet"]) == 2

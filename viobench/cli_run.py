@@ -274,7 +274,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--retry-failed", action="store_true", help="rerun cells whose stored record failed")
     p.add_argument("--retry-crashes", type=int, default=0, metavar="N",
                    help="rerun a cell whose model process was killed by a signal (a native crash) up to N more "
-                        "times (default 0); the record keeps the attempts and the crashes' reasons in its status")
+                        "times (default 0; not SIGKILL, not a --batch); the record keeps the attempts and the "
+                        "crashes' reasons in its status")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: this machine's processes (--jobs); ray: one Ray task per cell, on a local Ray "

@@ -29,6 +29,8 @@ def _names(text: str | None) -> list[str] | None:
 def _train(args: argparse.Namespace) -> int:
     from viobench.baselines import training as T
 
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
                       sequences=_names(args.sequences), max_steps=args.max_steps, progress=not args.quiet,
@@ -102,7 +104,8 @@ def add_parser(subparsers) -> None:
                    help="training sequences, comma-separated (default: the recipe's, the paper's training split "
                         "00,01,02,05,06,08,09); the test split is refused")
     p.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many optimiser steps (a quick check; --resume continues)")
+                   help="stop once the run has made this many optimiser steps in all, a resumed run's earlier steps "
+                        "included (a quick check)")
     p.add_argument("--out", default=None, help="run folder (default: ~/.cache/viobench/runs/<model>)")
     p.add_argument("--train-corruption", default=None,
                    help="comma-separated corruption strings, one drawn per training sample "

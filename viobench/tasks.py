@@ -9,7 +9,8 @@ How a batch is stepped is `viobench.runner`'s (`run_cells`): cells whose observa
 separate model instances, a finished slot gets None, and records equal batch size 1's but for timing.
 
 `retry_crashes` (a `CellTask`'s, `viobench run --retry-crashes N`): a cell whose worker process was killed
-by a signal (`WorkerCrashed`, e.g. a native library's abort) is run again, up to N more times; the record
+by a signal (`WorkerCrashed`, e.g. a native library's abort; not SIGKILL, which is the kernel's
+out-of-memory killer's, as memory use repeats) is run again, up to N more times; the record
 kept is the last attempt's, with `status.attempts` and the reasons of the crashed ones in
 `status.earlier_failures`. For non-deterministic native systems (ORB-SLAM3's threads) that crash at random.
 """
@@ -71,7 +72,7 @@ def run_task(task) -> list[ResultRecord]:
     records = run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
     retries = int(getattr(task, "retry_crashes", 0) or 0) if isinstance(task, CellTask) else 0
     earlier: list[str] = []
-    while retries > 0 and records[0].status.get("error_type") == "WorkerCrashed":
+    while retries > 0 and _retryable(records[0]):
         earlier.append(records[0].status["reason"])
         retries -= 1
         records = run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
@@ -79,6 +80,11 @@ def run_task(task) -> list[ResultRecord]:
         records[0].status["attempts"] = len(earlier) + 1
         records[0].status["earlier_failures"] = earlier
     return records
+
+
+def _retryable(rec: ResultRecord) -> bool:
+    """A native crash: killed by a signal other than SIGKILL (the kernel's out-of-memory killer, or ours)."""
+    return rec.status.get("error_type") == "WorkerCrashed" and "SIGKILL" not in (rec.status.get("reason") or "")
 
 
 def task_failed_records(task, reason: str, error_type: str | None = None) -> list[ResultRecord]:

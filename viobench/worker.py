@@ -361,9 +361,12 @@ class ProcessHost:
         try:
             code = self.proc.wait(10)
         except subprocess.TimeoutExpired:
-            self._kill()
-            code = self.proc.returncode
-        said = self._output.text() if self._output is not None else ""
+            try:
+                self.proc.kill()
+                code = self.proc.wait(10)
+            except (OSError, subprocess.TimeoutExpired):
+                code = self.proc.returncode
+        said = self._output.text() if self._output is not None else ""  # before _kill closes the log
         said = f"; its last output: {said}" if said else ""
         self._kill()
         if code is not None and code < 0:

@@ -73,6 +73,8 @@ class OutputTail:
         return out if len(out) <= TAIL_CHARS else "..." + out[-TAIL_CHARS:]
 
     def close(self) -> None:
+        if self._thread is not None:
+            self._thread.join(1.0)  # the worker's last stderr lines reach the runner's stderr
         if self.log_fd >= 0:
             os.close(self.log_fd)
             self.log_fd = -1
