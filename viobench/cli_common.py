@@ -25,6 +25,11 @@ class _Deprecated(argparse.Action):
             setattr(namespace, self.dest, values)
 
 
+def csv_list(text: str | None) -> list[str]:
+    """A comma-separated option as a list of its non-empty, stripped items."""
+    return [t.strip() for t in (text or "").split(",") if t.strip()]
+
+
 def add_results_option(p: argparse.ArgumentParser, *, old: tuple[str, ...] = (), repeatable: bool = False,
                        help: str | None = None) -> None:
     """`--results DIR`: the results folder of `viobench run` (records, trajectories, results.sqlite).

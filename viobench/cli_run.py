@@ -28,9 +28,7 @@ import json
 import sys
 from pathlib import Path
 
-
-def _csv(text: str | None) -> list[str]:
-    return [t.strip() for t in (text or "").split(",") if t.strip()]
+from viobench.cli_common import csv_list as _csv
 
 
 def _config(pairs: list[str] | None) -> dict:

@@ -17,13 +17,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from viobench.cli_common import csv_list
+
 
 def _recipe_choices() -> list[str]:
     return ["cpu", "paper"]
-
-
-def _names(text: str | None) -> list[str] | None:
-    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -33,7 +31,7 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
-                      sequences=_names(args.sequences), max_steps=args.max_steps, progress=not args.quiet,
+                      sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
                       install=not args.no_install, threads=args.threads or None)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
@@ -61,7 +59,7 @@ def _ablation(args: argparse.Namespace) -> int:
                     epochs=args.epochs, resume=bool(out is not None and (Path(out) / "checkpoint.pt").is_file()),
                     progress=not args.quiet, threads=args.threads or None)
             trained.append(m)
-    seqs = [s for s in (args.sequences or "04,07,10").split(",") if s]
+    seqs = csv_list(args.sequences or "04,07,10")
     cells = make_cells(T.ABLATION_MODELS, ["none"], sequences=seqs, dataset=args.dataset, root=args.root,
                        frames=args.frames, progress=not args.quiet)
     summary = run_grid(cells, args.out, LocalExecutor(args.jobs), progress=not args.quiet)

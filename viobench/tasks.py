@@ -70,7 +70,7 @@ class BatchTask:
 def run_task(task) -> list[ResultRecord]:
     """Run a `CellTask` or a `BatchTask`: its records (one per cell), with their files as artifacts."""
     records = run_cells(task.cells, None, plot=task.plot, limits=task.limits, isolation=task.isolation)
-    retries = int(getattr(task, "retry_crashes", 0) or 0) if isinstance(task, CellTask) else 0
+    retries = task.retry_crashes if isinstance(task, CellTask) else 0
     earlier: list[str] = []
     while retries > 0 and _retryable(records[0]):
         earlier.append(records[0].status["reason"])
