@@ -15,6 +15,10 @@ measurement model g: the camera-0 relative pose T_c0c1 = T_cam0_imu T_i0i1 inv(T
 rotation-vector mean / residual via `RotationStateOps`. The filter starts at the first window with IMU
 samples: g from the mean accelerometer reading, v = 0 with a 15 m/s standard deviation (the first update
 fixes it), biases 0.
+
+`time_offset` (s): the IMU clock's lag behind the frames; a sample stamped t is taken as measured at
+t - time_offset. The interval [t0, t1] is then integrated from the samples re-timed so, the last one held
+to t1 (the rest of the interval arrives with the next window; causal). 0 integrates the stamps as given.
 """
 
 from __future__ import annotations
@@ -57,8 +61,11 @@ class ImuStateFilter:
     """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
 
     def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise(),
-                 name: str = "IMU-state"):
+                 name: str = "IMU-state", time_offset: float = 0.0):
+        if not np.isfinite(time_offset) or abs(time_offset) > 1.0:
+            raise ValueError(f"imu time offset must be a finite number of seconds within [-1, 1], got {time_offset!r}")
         self.frames, self.points, self.noise, self.name = frames, points, noise, name
+        self.time_offset = float(time_offset)
         self.zops = RotationStateOps(6, rotvec_blocks=[3])
         self.ukf: UnscentedKalmanFilter | None = None
         self.last_sample = None
@@ -103,6 +110,7 @@ class ImuStateFilter:
         """Propagate the state over [t0, t1] with the observation's IMU window."""
         dt = max(t1 - t0, 1e-6)
         ts, acc, gyro = window_samples(obs)
+        ts = ts - self.time_offset
         if self.ukf is None:
             self._init_filter(acc)
         scale = 1.0

@@ -49,14 +49,22 @@ from viobench.model_api import Estimate, SequenceInfo, register_model
 
 PROPOSED_MODELS = {k: v[1] for k, v in LEARNED_MODELS.items() if v[0] == "proposed"}
 _VAR_FLOOR = (1e-6, 1e-8)  # m^2, rad^2
-IMU_R_SCALE = 8.0  # process="imu": the network's covariance x 8 (its errors are correlated from frame to frame)
+# process="imu", chosen on the validation tails of 05 and 06 (docs/models/proposed.md, "Runtime filter"):
+IMU_R_SCALE = 8.0  # the network's covariance x 8 (its errors are correlated from frame to frame)
+IMU_ACC_NOISE = 0.5  # m/s^2/sqrt(s), 2.5 x ukf-vio's
+IMU_GYRO_NOISE = 0.0015  # rad/s/sqrt(s), half ukf-vio's (with the time offset the gyro is that good)
+# process="imu": the embedded IMU's lag behind the frames [s], the median over the training sequences of the
+# shift that best aligns the gyro with the ground-truth rotation (scripts/imu_time_offset.py)
+IMU_TIME_OFFSET = 0.055
 
 
 class ProposedVio:
     """The proposed network + UKF. Config: `model` (registered name), `weights` (path; default the weights
     lookup), `mc_samples` (None: the trained config's), `process` ("imu" or "branch"; None: "imu" where
     the variant uses the IMU), `r_scale` (None: 8.0 for "imu", 1.0 for "branch"), `gate` (None), the IMU
-    state's noise densities (`acc_noise` 1.0 m/s^2/sqrt(s), the others `ImuNoise`'s defaults), for
+    state's noise densities (`acc_noise` 0.5 m/s^2/sqrt(s), `gyro_noise` 0.0015 rad/s/sqrt(s), the others
+    `ImuNoise`'s defaults) and its
+    `imu_time_offset` (0.055 s: the IMU's lag behind the frames, `ImuStateFilter.time_offset`), for
     "branch" `q_scale` (1.0), `cv_q_trans` (0.5 m), `cv_q_rot` (0.02 rad); UKF `alpha` (1e-3), `beta` (2),
     `gamma` (1), `device` ("cpu"), `threads` (torch threads, default 1 so that parallel cells do not
     oversubscribe the cores; 0 leaves torch's setting)."""
@@ -64,9 +72,11 @@ class ProposedVio:
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
                  gate: float | None = None, cv_q_trans: float = 0.5, cv_q_rot: float = 0.02,
-                 acc_noise: float = 1.0, gyro_noise: float = 0.003, acc_bias_walk: float = 1e-3,
+                 acc_noise: float = IMU_ACC_NOISE, gyro_noise: float = IMU_GYRO_NOISE,
+                 acc_bias_walk: float = 1e-3,
                  gyro_bias_walk: float = 1e-5, gravity_walk: float = 0.01, dropout_q_scale: float = 25.0,
-                 alpha: float = 1e-3, beta: float = 2.0, gamma: float = 1.0, device: str = "cpu",
+                 imu_time_offset: float = IMU_TIME_OFFSET, alpha: float = 1e-3, beta: float = 2.0,
+                 gamma: float = 1.0, device: str = "cpu",
                  threads: int | None = 1):
         from viobench.baselines.imu_state import ImuNoise
 
@@ -82,13 +92,14 @@ class ProposedVio:
         if process == "imu" and vision_only:
             raise ValueError(f"{model} ignores the IMU, so its filter cannot be process='imu'; use 'branch'")
         self.process = process
+        self.imu_time_offset = float(imu_time_offset)
         self.gate = None if gate is None else float(gate)
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
                               float(gravity_walk), float(dropout_q_scale))
         self.model_name = model
         self.weights_path = find_weights(model, weights)  # raises, naming the training command
         self.mc_samples = None if mc_samples is None else int(mc_samples)
-        if r_scale is None:  # chosen on the validation tails of 05 and 06 (docs/models/proposed.md)
+        if r_scale is None:
             r_scale = IMU_R_SCALE if process == "imu" else 1.0
         self.q_scale, self.r_scale = float(q_scale), float(r_scale)
         self.cv_q = np.array([float(cv_q_trans) ** 2] * 3 + [float(cv_q_rot) ** 2] * 3)
@@ -131,7 +142,7 @@ class ProposedVio:
                 raise ValueError(f"{e}; or run it with --config process=branch (the per-frame filter, which needs "
                                  "no calibration)") from None
             self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise,
-                                         self.model_name)
+                                         self.model_name, time_offset=self.imu_time_offset)
         else:
             self.ops = RotationStateOps(6, rotvec_blocks=[3])
             self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
@@ -289,9 +300,12 @@ _DESCRIPTIONS = {
     "proposed-vision-only": "Proposed ablation: visual branch only, uncertainty loss, constant-velocity UKF",
 }
 
+# the IMU variants' filter, in the registry's defaults: part of every cell's identity, so records of an earlier
+# filter (the first release's per-frame one, config {}; the untimed IMU state, {"process": "imu"}) never match
+# (r_scale stays out: its default depends on `process`)
+FILTER_DEFAULTS = {"process": "imu", "imu_time_offset": IMU_TIME_OFFSET, "acc_noise": IMU_ACC_NOISE,
+                   "gyro_noise": IMU_GYRO_NOISE}
 for _name, _variant in PROPOSED_MODELS.items():
-    # the IMU variants name their filter in the registry's defaults, so it is part of every cell's identity
-    # (records of the first release's per-frame filter, config {}, are never taken for this one's)
     register_model(_name, requires=() if _variant == "vision_only" else ("imu",),
                    description=_DESCRIPTIONS[_name],
-                   **({} if _variant == "vision_only" else {"process": "imu"}))(_factory(_name))
+                   **({} if _variant == "vision_only" else FILTER_DEFAULTS))(_factory(_name))

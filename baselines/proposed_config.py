@@ -47,6 +47,10 @@ class ProposedConfig:
     multiscale_kernels: tuple[int, ...] = (7, 5, 3)  # the paper's parallel 7x7, 5x5, 3x3
     batch_norm: bool = True
     visual_pool: tuple[int, int] = (2, 4)  # adaptive average pool before the projection (H, W)
+    # CoordConv input (ours): the pixel column and row, in [-1, 1], as two more input channels. A ground
+    # point's depth is fixed by its image row (camera height), so the same flow means another speed in
+    # another row; a translation-equivariant trunk pooled to 2 x 4 sees the row only coarsely.
+    coord_channels: bool = False
 
     # ---- inertial branch: the ViT over the IMU window ------------------------------------------
     imu_window: int = 11  # 100 Hz samples between 10 Hz frames, both ends (viobench.env.IMU_WINDOW)

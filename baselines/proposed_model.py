@@ -101,12 +101,14 @@ class ResidualBlock(nn.Module):
 
 
 class MultiscaleCNN(nn.Module):
-    """The visual branch: (B, 2, H, W) normalised frame pair -> (B, feature_dim) feature."""
+    """The visual branch: (B, 2, H, W) normalised frame pair -> (B, feature_dim) feature (`coord_channels`:
+    the pixel coordinates enter as two more channels, so the trunk can tell where in the image a motion is)."""
 
     def __init__(self, cfg: ProposedConfig):
         super().__init__()
         stages: list[nn.Module] = []
-        cin = 2
+        self.coords = bool(getattr(cfg, "coord_channels", False))
+        cin = 4 if self.coords else 2
         for cout, k, s, kind in zip(cfg.cnn_channels, cfg.cnn_kernels, cfg.cnn_strides, cfg.cnn_blocks):
             if kind == "conv":
                 stages.append(_conv(cin, cout, k, s, cfg.batch_norm))
@@ -122,6 +124,11 @@ class MultiscaleCNN(nn.Module):
                                      nn.ReLU(inplace=True), nn.Dropout(cfg.dropout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.coords:  # CoordConv: each pixel's column and row in [-1, 1] as two more input channels
+            B, _, H, W = x.shape
+            gy, gx = torch.meshgrid(torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype),
+                                    torch.linspace(-1.0, 1.0, W, device=x.device, dtype=x.dtype), indexing="ij")
+            x = torch.cat([x, torch.stack([gx, gy]).expand(B, 2, H, W)], dim=1)
         return self.project(self.pool(self.stages(x)))
 
 

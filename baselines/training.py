@@ -66,8 +66,17 @@ from viobench.baselines.learned import (  # noqa: F401  (re-exported: the traini
     weights_dir,
 )
 
+from viobench.baselines.training_data import (  # noqa: F401  (re-exported)
+    EpochBatches,
+    TrainingData,
+    collate,
+    split_frames,
+    training_index,
+)
+
 from viobench.data.cache import sha256_file as _sha256
-from viobench.corruptions.registry import sequence_id
+
+_collate = collate
 
 
 # ===================================================================== recipes
@@ -98,11 +107,14 @@ class Recipe:
     image_width: int | None = None
     seed: int = 0
     checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
+    mirror: float = 0.0  # probability that a training window is mirrored left-right (`training_data.mirror`)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):
         if self.keep not in ("best", "last"):
             raise ValueError(f"recipe keep must be 'best' or 'last', got {self.keep!r}")
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"recipe mirror is a probability in [0, 1], got {self.mirror!r}")
 
     def replace(self, **kw) -> Recipe:
         kw = {k: v for k, v in kw.items() if v is not None}
@@ -117,113 +129,15 @@ class Recipe:
 
 
 RECIPES = {
-    # `proposed`: 915 s measured on 1 thread of a shared 2-core CPU at 96 x 320 (docs/models/proposed.md)
-    "cpu": Recipe(),
+    # the CPU recipe: 10 x 7200 pairs (4500 steps of 16) at 96 x 320, < 1 h on one core (docs/TRAINING.md)
+    "cpu": Recipe(epochs=10, pairs_per_epoch=7200, mirror=0.5),
+    # the ablation recipe (Table 3 variants x 3 training seeds): the first CPU recipe, 8 x 4000 pairs, ~18 min
+    "ablation": Recipe(name="ablation", mirror=0.5),
     # paper scale, for a GPU: every pair every epoch, the paper's added-noise training, native-ish size
     "paper": Recipe(name="paper", epochs=60, batch_size=32, lr=1e-4, pairs_per_epoch=None, val_frames=None,
                     train_corruption="none,imu_noise,blur,occlusion,frame_omission,imu_dropout",
-                    image_height=192, image_width=640, checkpoint_every=1000),
+                    image_height=192, image_width=640, checkpoint_every=1000, mirror=0.5),
 }
-
-
-# ===================================================================== data
-class TrainingData:
-    """Windows of `seq_len` consecutive frame pairs from the training sequences, through the env.
-
-    `window(name, k, corruption, seed)` -> dict images (L+1, h, w) uint8 (frames k-L .. k; `_collate`
-    makes them float32 in [0, 1]),
-    imu (L, K, 6) float32, imu_mask (L, K) float32, target (L, 6) float64 (gt relative poses: translation,
-    rotation vector), valid (L+1,). Clean windows are cached in memory (they do not change)."""
-
-    def __init__(self, sequences: Iterable[str], size: tuple[int, int], seq_len: int = 1,
-                 dataset: str = "embedded", root: str | None = None, cache: bool = True):
-        from viobench.data import open_sequence
-
-        self.size, self.L = (int(size[0]), int(size[1])), int(seq_len)
-        self.root = None if dataset == "embedded" else root
-        if dataset == "kitti" and root is None:
-            raise ValueError("--dataset kitti needs --root")
-        self.seqs = {n: open_sequence(n, root=self.root, progress=True) for n in sequences}
-        for n, s in self.seqs.items():
-            if s.poses is None:
-                raise ValueError(f"training sequence {n} has no ground-truth poses")
-        self._envs: dict = {}
-        self._cache: dict | None = {} if cache else None
-
-    def __len__(self) -> int:
-        return len(self.seqs)
-
-    def length(self, name: str) -> int:
-        return len(self.seqs[name])
-
-    def _env(self, name: str, corruption: str):
-        from viobench.env import make_kitti_env
-
-        key = (name, corruption)
-        if key not in self._envs:
-            self._envs[key] = make_kitti_env(self.seqs[name], corruption=corruption, reveal_ground_truth=True)
-        return self._envs[key]
-
-    def window(self, name: str, k: int, corruption: str = "none", seed: int = 0, length: int | None = None) -> dict:
-        L = self.L if length is None else int(length)
-        clean = corruption == "none"
-        key = (name, int(k), L)
-        if clean and self._cache is not None and key in self._cache:
-            return self._cache[key]
-        env = self._env(name, corruption)
-        obs, info = env.reset(seed=int(seed), options={"start": k - L, "stop": k + 1})
-        imgs, valid, imu, mask, target = [resize_gray(obs["image"], self.size)], [int(obs["image_valid"])], [], [], []
-        for _ in range(L):
-            obs, _, _, _, info = env.step(np.zeros(6))
-            imgs.append(resize_gray(obs["image"], self.size))
-            valid.append(int(obs["image_valid"]))
-            imu.append(np.asarray(obs["imu"], np.float32))
-            mask.append(np.asarray(obs["imu_mask"], np.float32))
-            target.append(np.asarray(info["gt_relative"], np.float64))
-        w = {"images": np.stack(imgs), "imu": np.stack(imu), "imu_mask": np.stack(mask),
-             "target": np.stack(target), "valid": np.asarray(valid)}
-        if clean and self._cache is not None:
-            self._cache[key] = w
-        return w
-
-
-def split_frames(n: int, val_fraction: float, seq_len: int, val_frames: int | None):
-    """(training window ends, validation frame range) of a sequence of n frames: validation = the last
-    ceil(val_fraction * n) frames (at most `val_frames` of them, from its start); a training window
-    (frames k-L .. k) lies entirely before it."""
-    n_val = max(2, int(math.ceil(val_fraction * n)))
-    v0 = n - n_val
-    v1 = n if val_frames is None else min(n, v0 + max(2, int(val_frames)))
-    train_ends = np.arange(seq_len, v0)
-    return train_ends, (v0, v1)
-
-
-def training_index(data: TrainingData, recipe: Recipe, seq_len: int, epoch: int = 0) -> list[tuple[str, int]]:
-    """The list of (sequence, window end) trained on in `epoch` (the same every epoch unless `resample`)."""
-    pools = {n: split_frames(data.length(n), recipe.val_fraction, seq_len, recipe.val_frames)[0] for n in data.seqs}
-    total = sum(len(p) for p in pools.values())
-    if total == 0:
-        raise ValueError("no training pairs: the sequences are too short for the validation split")
-    windows = None if recipe.pairs_per_epoch is None else max(1, math.ceil(recipe.pairs_per_epoch / seq_len))
-    out: list[tuple[str, int]] = []
-    for n, pool in pools.items():
-        if windows is None or windows >= total:
-            pick = pool
-        else:
-            m = max(1, int(round(windows * len(pool) / total)))
-            step = len(pool) / m
-            phase = 0.0
-            if recipe.resample:
-                phase = np.random.default_rng([recipe.seed, epoch, sequence_id(n)]).random() * step
-            pick = pool[np.minimum(len(pool) - 1, (phase + step * np.arange(m)).astype(int))]
-        out += [(n, int(k)) for k in np.unique(pick)]
-    return out
-
-
-def _collate(windows: list[dict]) -> dict[str, np.ndarray]:
-    b = {k: np.stack([w[k] for w in windows]) for k in ("images", "imu", "imu_mask", "target")}
-    b["images"] = b["images"].astype(np.float32) * (1.0 / 255.0)  # exactly prepare_image's values
-    return b
 
 
 # ===================================================================== model adapters
@@ -341,12 +255,13 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
           dataset: str = "embedded", root: str | None = None, device: str = "auto", resume: bool = False,
           epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
           sequences: list[str] | None = None, progress: bool = True, install: bool = True,
-          threads: int | None = 1) -> dict:
+          threads: int | None = 1, seed: int | None = None, prefetch: bool = True) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
     `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
     `max_steps` stops after that many optimiser steps in total (tests; the checkpoint then allows resuming).
-    `threads`: torch.set_num_threads (default 1; None leaves it)."""
+    `threads`: torch.set_num_threads (default 1; None leaves it). `seed` replaces the recipe's training seed.
+    `prefetch` builds each batch in a background thread while the previous one trains (same batches)."""
     import torch
     from tqdm import tqdm
 
@@ -355,7 +270,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         if recipe not in RECIPES:
             raise ValueError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
         recipe = RECIPES[recipe]
-    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences)
+    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed)
     from viobench.data.embedded import SPLITS
 
     leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))
@@ -436,13 +351,14 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         order = rng.permutation(len(index))
         draws = rng.integers(0, len(corrs), size=len(index))
         cseeds = rng.integers(0, 2 ** 31 - 1, size=len(index))
+        mirrored = rng.random(len(index)) < recipe.mirror if recipe.mirror else np.zeros(len(index), bool)
+        specs = [[(*index[i], corrs[draws[i]], int(cseeds[i]), bool(mirrored[i]))
+                  for i in order[b * recipe.batch_size:(b + 1) * recipe.batch_size]] for b in range(steps_per_epoch)]
         net.train()
         bar = tqdm(total=steps_per_epoch, initial=batch_in_epoch, desc=f"{model} epoch {epoch + 1}/{recipe.epochs}",
                    disable=not progress, dynamic_ncols=True, file=sys.stderr)
         running = []
-        for b in range(batch_in_epoch, steps_per_epoch):
-            idx = order[b * recipe.batch_size:(b + 1) * recipe.batch_size]
-            batch = _collate([data.window(*index[i], corruption=corrs[draws[i]], seed=int(cseeds[i])) for i in idx])
+        for b, batch in EpochBatches(data, specs, batch_in_epoch, prefetch=prefetch):
             loss, parts = adapter.loss(batch, dev, step)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -34,17 +34,19 @@ class UkfVio:
     Parameters: `alpha` (1e-3), `beta` (2), `gamma` (the paper's secondary scaling, 1); process noise
     densities `acc_noise` (0.2 m/s^2/sqrt(s)), `gyro_noise` (0.003 rad/s/sqrt(s)), `acc_bias_walk` (1e-3),
     `gyro_bias_walk` (1e-5), `gravity_walk` (0.01 m/s^2/sqrt(s)); `vo_r_scale` (1.0), `gate` (60),
-    `dropout_q_scale` (25); `tracker`: keyword overrides of the stereo front end.
+    `dropout_q_scale` (25); `imu_time_offset` (0 s: the IMU's lag behind the frames,
+    `ImuStateFilter.time_offset`); `tracker`: keyword overrides of the stereo front end.
     """
 
     def __init__(self, alpha: float = 1e-3, beta: float = 2.0, gamma: float = 1.0, acc_noise: float = 0.2,
                  gyro_noise: float = 0.003, acc_bias_walk: float = 1e-3, gyro_bias_walk: float = 1e-5,
                  gravity_walk: float = 0.01, vo_r_scale: float = 1.0, gate: float = 60.0,
-                 dropout_q_scale: float = 25.0, tracker: dict | None = None):
+                 dropout_q_scale: float = 25.0, imu_time_offset: float = 0.0, tracker: dict | None = None):
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
                               float(gravity_walk), float(dropout_q_scale))
         self.vo_r_scale, self.gate = float(vo_r_scale), float(gate)
+        self.imu_time_offset = float(imu_time_offset)
         self.tracker_cfg = dict(tracker or {})
         SigmaPoints(N, self.alpha, self.beta, self.gamma)  # validate early
 
@@ -66,7 +68,8 @@ class UkfVio:
         if not info.stereo:
             raise ValueError("ukf-vio needs stereo observations (image_right); make the env with stereo=True")
         self.tracker = StereoTracker(info.K, info.baseline_m, **self.tracker_cfg)
-        self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise, "ukf-vio")
+        self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise, "ukf-vio",
+                                     time_offset=self.imu_time_offset)
         self.t_prev: float | None = None
         self.n_updates = self.n_skipped = self.n_gated = 0
 

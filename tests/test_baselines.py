@@ -75,6 +75,23 @@ def test_ukf_vio_runs(clean_runs):
     assert np.mean(_rel_trans_err(rel, gt)) < 0.05
 
 
+def test_imu_time_offset_brings_the_gyro_onto_the_frames(clean_runs):
+    """The embedded IMU lags the frames by ~55 ms (scripts/imu_time_offset.py); re-timing its samples lowers
+    ukf-vio's relative rotation error against the ground truth."""
+    from viobench.geometry import invert
+    from scipy.spatial.transform import Rotation
+
+    def rot_err(rel, gt):
+        g = np.array([invert(a) @ b for a, b in zip(gt[:-1], gt[1:])])
+        e = [Rotation.from_rotvec(r[3:]).inv() * Rotation.from_matrix(x[:3, :3]) for r, x in zip(rel[1:], g)]
+        return float(np.mean([x.magnitude() for x in e]))
+
+    _, rel0, _, gt, _ = clean_runs["ukf-vio"]
+    _, rel1, _, _, model = _run("ukf-vio", imu_time_offset=0.055)
+    assert model.filter.time_offset == 0.055
+    assert rot_err(rel1, gt) < 0.8 * rot_err(rel0, gt)
+
+
 def test_ukf_vio_exposes_sigma_point_parameters(prepared_04):
     model = create_model("ukf-vio", alpha=0.5, beta=2.0, gamma=0.0)
     from viobench.env import make_kitti_env

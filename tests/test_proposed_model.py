@@ -396,6 +396,34 @@ def test_parameter_count_matches_the_model_card():
     assert sizes["all"] == n and sizes["vision_only"] < sizes["standard_fusion"] < n
 
 
+def test_coord_channels_tell_the_trunk_where_a_pattern_is():
+    """Without coordinates the trunk is translation-equivariant up to its padding: a blob's features barely
+    depend on its row; with them, the first convolution sees the row (two more input channels, 2 x 7 x 7 x 24
+    weights), so the same blob in another row gives another feature."""
+    torch.manual_seed(0)
+    plain, coord = MultiscaleCNN(ProposedConfig()), MultiscaleCNN(ProposedConfig(coord_channels=True))
+    assert count_parameters(coord) - count_parameters(plain) == 2 * 7 * 7 * 24
+    assert abs(count_parameters(ProposedNet(ProposedConfig(coord_channels=True))) - PAPER_PARAMS) / PAPER_PARAMS < 0.05
+    x = torch.zeros(2, 2, 64, 64)
+    x[0, :, 20:28, 28:36] = 1.0  # the same blob, 16 rows apart
+    x[1, :, 36:44, 28:36] = 1.0
+    with torch.no_grad():
+        coord.stages[0][0].weight[:, :2] = plain.stages[0][0].weight  # the same image weights
+    for net in (plain, coord):
+        net.eval()
+    seen = []
+    coord.stages[0].register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+    with torch.no_grad():
+        out = coord(x)
+        grid = torch.stack(torch.meshgrid(torch.linspace(-1, 1, 64), torch.linspace(-1, 1, 64), indexing="xy"))
+        f_plain, f_coord = plain.stages[0](x), coord.stages[0](torch.cat([x, grid.expand(2, 2, 64, 64)], 1))
+    assert seen[0].shape == (2, 4, 64, 64) and torch.equal(seen[0][1, 2:], grid)  # what forward feeds the trunk
+    # first stage: the plain features of the two blobs are shifted copies; with coordinates they are not
+    assert torch.allclose(f_plain[0, :, 10:14, 14:18], f_plain[1, :, 18:22, 14:18], atol=1e-5)
+    assert not torch.allclose(f_coord[0, :, 10:14, 14:18], f_coord[1, :, 18:22, 14:18], atol=1e-3)
+    assert out.shape == (2, ProposedConfig().feature_dim) and torch.isfinite(out).all()
+
+
 def test_baselines_package_does_not_import_torch():
     code = ("import sys, viobench.baselines, viobench.baselines.proposed_config; "
             "assert 'torch' not in sys.modules, 'torch imported'")

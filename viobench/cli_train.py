@@ -1,11 +1,11 @@
 """`viobench train` (train one learned model) and `viobench ablation` (train the missing variants, run them
 on the test split, write the ablation table). See docs/TRAINING.md.
 
-    viobench train --model M [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
+    viobench train --model M [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
-                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--no-install] [--quiet]
-    viobench ablation [--recipe cpu|paper] [--epochs N] [--dataset embedded|kitti --root R]
-                      [--device auto|cpu|cuda] [--threads N] [--out DIR] [--train-out DIR]
+                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--no-install] [--quiet]
+    viobench ablation [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
+                      [--device auto|cpu|cuda] [--threads N] [--seed S] [--out DIR] [--train-out DIR]
                       [--sequences 04,07,10] [--frames START:STOP] [--jobs N] [--quiet]
 
 torch is imported only when a command runs (building the parser stays light).
@@ -21,7 +21,9 @@ from viobench.cli_common import csv_list
 
 
 def _recipe_choices() -> list[str]:
-    return ["cpu", "paper"]
+    from viobench.baselines.training import RECIPES
+
+    return list(RECIPES)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -32,7 +34,7 @@ def _train(args: argparse.Namespace) -> int:
     summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
                       sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
-                      install=not args.no_install, threads=args.threads or None)
+                      install=not args.no_install, threads=args.threads or None, seed=args.seed)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -57,7 +59,7 @@ def _ablation(args: argparse.Namespace) -> int:
             out = None if args.train_out is None else Path(args.train_out) / m
             T.train(m, args.recipe, out, dataset=args.dataset, root=args.root, device=args.device,
                     epochs=args.epochs, resume=bool(out is not None and (Path(out) / "checkpoint.pt").is_file()),
-                    progress=not args.quiet, threads=args.threads or None)
+                    progress=not args.quiet, threads=args.threads or None, seed=args.seed)
             trained.append(m)
     seqs = csv_list(args.sequences or "04,07,10")
     cells = make_cells(T.ABLATION_MODELS, ["none"], sequences=seqs, dataset=args.dataset, root=args.root,
@@ -79,7 +81,7 @@ def _add_shared(p: argparse.ArgumentParser, training: str) -> None:
     """The options `train` and `ablation` share; `training` says what they train (help text)."""
     p.add_argument("--recipe", choices=_recipe_choices(), default="cpu",
                    help=f"recipe for {training}: cpu (reduced resolution and frame subsample, < 1 h on a 2-core "
-                        "CPU; default) or paper (GPU scale)")
+                        "CPU; default), ablation (shorter, ~20 min: the ablation's runs) or paper (GPU scale)")
     p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
     p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
                    help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
@@ -87,7 +89,9 @@ def _add_shared(p: argparse.ArgumentParser, training: str) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                    help=f"torch device for {training}: auto (cuda when torch sees one, else cpu; default), cpu "
                         "or cuda")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 leaves torch's default)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (default 0: torch's default, every core; training runs one job at a time)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's, 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

@@ -1,0 +1,99 @@
+"""Training samples: the per-frame cache gives the env's own windows, an IMU-only corruption keeps the clean
+images, the mirror augmentation is the reflection that scipy computes, prefetching changes no batch."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from viobench.baselines import training_data as D
+from viobench.data.cache import T_cam0_imu
+
+MINI = Path(__file__).parent / "data" / "kitti_mini"
+
+
+@pytest.fixture(scope="module")
+def data():
+    return D.TrainingData(["06"], (96, 32), 1, dataset="kitti", root=str(MINI))
+
+
+def _same(a: dict, b: dict) -> None:
+    for key in ("images", "imu", "imu_mask", "target", "valid"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_cached_windows_equal_the_envs(data):
+    fresh = D.TrainingData(["06"], (96, 32), 2, dataset="kitti", root=str(MINI), cache=False)
+    first = {k: data.window("06", k) for k in (5, 6, 7)}  # reads through the env, fills the cache
+    assert data._cached("06", 7, 2)  # frames 5..7 and intervals 6, 7 are cached: a 2-pair window needs no env
+    _same(data.window("06", 7, length=2), fresh.window("06", 7))
+    for k, w in first.items():
+        _same(data.window("06", k), w)
+
+
+def test_imu_only_corruption_keeps_clean_images_and_changes_the_imu(data):
+    clean = data.window("06", 12)
+    noisy = data.window("06", 12, corruption="imu_noise", seed=3)
+    np.testing.assert_array_equal(noisy["images"], clean["images"])
+    assert not np.array_equal(noisy["imu"], clean["imu"])
+    blurred = data.window("06", 12, corruption="blur", seed=3)
+    assert not np.array_equal(blurred["images"], clean["images"])
+    assert D.imu_only("imu_noise+imu_dropout") and not D.imu_only("occlusion+imu_noise") and not D.imu_only("all")
+
+
+def _mirror_matrix() -> np.ndarray:
+    return np.diag([-1.0, 1.0, 1.0])  # camera 0: x right
+
+
+def test_mirrored_target_is_the_reflected_pose():
+    rng = np.random.default_rng(0)
+    M = _mirror_matrix()
+    for _ in range(20):
+        t, r = rng.normal(size=3), rng.normal(size=3) * 0.3
+        w = {"images": np.zeros((2, 4, 6), np.uint8), "imu": np.zeros((1, 11, 6), np.float32),
+             "target": np.r_[t, r][None]}
+        m = D.mirror(w)["target"][0]
+        R = M @ Rotation.from_rotvec(r).as_matrix() @ M
+        np.testing.assert_allclose(m[:3], M @ t, atol=1e-12)
+        np.testing.assert_allclose(m[3:], Rotation.from_matrix(R).as_rotvec(), atol=1e-9)
+
+
+def test_mirrored_imu_agrees_with_the_mirrored_camera_motion():
+    """The reflected gyro, taken into camera 0 with the embedded T_cam0_imu, turns the camera as the reflected
+    camera rotation does (to the calibration's misalignment from the pure axis swap), and the reflected
+    specific force is the reflected camera-frame force."""
+    R_ci = T_cam0_imu("04")[:3, :3]
+    M = _mirror_matrix()
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        imu = rng.normal(size=6).astype(np.float32) * np.array([2, 2, 2, 0.2, 0.2, 0.2], np.float32)
+        w = D.mirror({"images": np.zeros((2, 4, 6), np.uint8), "imu": imu[None, None], "target": np.zeros((1, 6))})
+        f, g = imu[:3].astype(float), imu[3:].astype(float)
+        f2, g2 = w["imu"][0, 0, :3].astype(float), w["imu"][0, 0, 3:].astype(float)
+        R_cam = R_ci @ Rotation.from_rotvec(g).as_matrix() @ R_ci.T
+        R_cam2 = R_ci @ Rotation.from_rotvec(g2).as_matrix() @ R_ci.T
+        err = Rotation.from_matrix((M @ R_cam @ M).T @ R_cam2).magnitude()
+        assert err < 0.05 * np.linalg.norm(g) + 1e-6
+        np.testing.assert_allclose(R_ci @ f2, M @ (R_ci @ f), atol=0.05 * np.linalg.norm(f))
+    img = np.zeros((1, 3, 5), np.uint8)
+    img[0, 1, 0] = 255
+    assert D.mirror({"images": img, "imu": np.zeros((1, 1, 6), np.float32), "target": np.zeros((1, 6))})[
+        "images"][0, 1, 4] == 255
+
+
+def test_prefetched_batches_equal_the_direct_ones(data):
+    specs = [[("06", 10 + b, "none" if b % 2 else "blur", 100 + b, b == 1), ("06", 30 - b, "imu_noise", b, False)]
+             for b in range(4)]
+    direct = list(D.EpochBatches(data, specs, prefetch=False))
+    ahead = list(D.EpochBatches(data, specs, prefetch=True))
+    late = list(D.EpochBatches(data, specs, start=2, prefetch=True))
+    assert [b for b, _ in direct] == [0, 1, 2, 3] and [b for b, _ in late] == [2, 3]
+    for (_, x), (_, y) in zip(direct, ahead):
+        for key in x:
+            np.testing.assert_array_equal(x[key], y[key])
+    np.testing.assert_array_equal(late[0][1]["images"], direct[2][1]["images"])
+    np.testing.assert_array_equal(direct[1][1]["images"][0], D.collate([D.mirror(data.window("06", 11))])["images"][0])
+    assert np.array_equal(direct[1][1]["images"][0, :, :, ::-1], D.collate([data.window("06", 11)])["images"][0])
