@@ -303,6 +303,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, total_steps) / max(total_steps, 1))) * 0.95 + 0.05)
     step, epoch, batch_in_epoch = 0, 0, 0
     history: list[dict] = []
+    spent = 0.0  # training seconds before this process (a resumed run's), up to its last checkpoint
     corrs = [c.strip() for c in recipe.train_corruption.split(",") if c.strip()] or ["none"]
 
     if resume:
@@ -326,6 +327,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         torch.set_rng_state(state["torch_rng"].cpu())
         step, epoch, batch_in_epoch = int(meta["step"]), int(meta["epoch"]), int(meta["batch_in_epoch"])
         history = list(meta.get("history") or [])
+        spent = float(meta.get("seconds") or (history[-1]["seconds"] if history else 0.0))
         _log(f"resumed {model} from {ckpt} at step {step} (epoch {epoch + 1}, batch {batch_in_epoch})", log_path)
     else:
         _log(f"training {model} ({recipe.name} recipe) on {', '.join(recipe.sequences)} -> {out}; "
@@ -338,9 +340,9 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         _atomic_torch_save(state, ckpt)
         _atomic_json({"format": CKPT_FORMAT, "model": model, "config": cfg_dict, "recipe": recipe.to_dict(),
                       "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "history": history,
-                      "sha256": _sha256(ckpt), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}, sidecar_path(ckpt))
+                      "seconds": round(time.time() - t_start, 1), "sha256": _sha256(ckpt), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}, sidecar_path(ckpt))
 
-    t_start = time.time()
+    t_start = time.time() - spent  # `seconds` in the history count the training time across resumes
     stopped = False
     adapter = _Adapter(model, net)
     best = out / "best.pt"

@@ -161,6 +161,8 @@ def test_resume_continues_from_saved_step(tmp_path):
                 config={"image_height": 40, "image_width": 96}, progress=False, install=False)
     s2 = tiny_train("proposed-standard-fusion", out, recipe=r, resume=True)
     assert s2["finished"] and s2["step"] == 4 and [h["epoch"] for h in s2["history"]] == [1, 2]
+    # the history's seconds count the first process's training time too
+    assert meta["seconds"] >= s2["history"][0]["seconds"] > 0 and s2["history"][1]["seconds"] > meta["seconds"]
     # a corrupted checkpoint is refused clearly
     (out / "checkpoint.pt").write_bytes(b"garbage")
     with pytest.raises(T.CheckpointError, match="checkpoint.pt: checksum mismatch"):
