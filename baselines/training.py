@@ -340,7 +340,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         _atomic_torch_save(state, ckpt)
         _atomic_json({"format": CKPT_FORMAT, "model": model, "config": cfg_dict, "recipe": recipe.to_dict(),
                       "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "history": history,
-                      "seconds": round(time.time() - t_start, 1), "sha256": _sha256(ckpt), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}, sidecar_path(ckpt))
+                      "seconds": round(time.time() - t_start, 1), "sha256": _sha256(ckpt),
+                      "time": time.strftime("%Y-%m-%dT%H:%M:%S")}, sidecar_path(ckpt))
 
     t_start = time.time() - spent  # `seconds` in the history count the training time across resumes
     stopped = False

@@ -4,8 +4,8 @@ batches, the mirror augmentation and a one-batch-ahead prefetch (docs/TRAINING.m
 Windows are read exactly as a model sees them at test time (`make_kitti_env(..., reveal_ground_truth=True)`,
 native images, optionally corrupted), then resized with `resize_gray` (the runtime models' `prepare_image`).
 Clean frames and clean IMU intervals are cached in memory per frame, so a clean window is assembled
-without the env once its frames were read, and a window under an IMU-only corruption (`imu_noise`, ...)
-reuses the clean cached images (its images are the clean ones by construction) and reads only its IMU.
+without the env once its frames were read; a window under an IMU-only corruption (`imu_noise`, ...) is
+read through the env and its images, the clean ones by construction, are kept for later clean windows.
 """
 
 from __future__ import annotations
@@ -87,14 +87,14 @@ class TrainingData:
         return {"images": np.stack(imgs), "imu": np.stack(imu), "imu_mask": np.stack(mask),
                 "target": np.stack(target), "valid": np.asarray(valid)}
 
-    def _cached(self, name: str, k: int, L: int, steps: bool = True) -> bool:
+    def _cached(self, name: str, k: int, L: int) -> bool:
         return (all((name, j) in self._frames for j in range(k - L, k + 1))
-                and (not steps or all((name, j) in self._steps for j in range(k - L + 1, k + 1))))
+                and all((name, j) in self._steps for j in range(k - L + 1, k + 1)))
 
-    def _store(self, name: str, k: int, L: int, w: dict) -> None:
+    def _store(self, name: str, k: int, L: int, w: dict, steps: bool = True) -> None:
         for i, j in enumerate(range(k - L, k + 1)):
             self._frames.setdefault((name, j), w["images"][i])
-            if i:
+            if steps and i:
                 self._steps.setdefault((name, j), (w["imu"][i - 1], w["imu_mask"][i - 1], w["target"][i - 1]))
 
     def window(self, name: str, k: int, corruption: str = "none", seed: int = 0, length: int | None = None) -> dict:
@@ -115,8 +115,7 @@ class TrainingData:
             if corruption not in self._imu_only:
                 self._imu_only[corruption] = imu_only(corruption)
             if self._imu_only[corruption]:  # its frames are the clean ones: keep them for clean windows
-                for i, j in enumerate(range(k - L, k + 1)):
-                    self._frames.setdefault((name, j), w["images"][i])
+                self._store(name, k, L, w, steps=False)
         return w
 
 
