@@ -60,15 +60,37 @@ def train_command(model: str) -> str:
     return f"viobench train --model {model}"
 
 
-def weights_candidates(model: str) -> list[Path]:
-    return [weights_dir() / f"{model}.pt", PACKAGE_WEIGHTS / f"{model}.pt"]
+def weights_name(model: str, train_seed: int | None = None) -> str:
+    """The file name of `model`'s weights: `<model>.pt`, or `<model>.seed<k>.pt` for training seed k (the
+    ablation's runs, `viobench ablation`)."""
+    if train_seed is None:
+        return f"{model}.pt"
+    if isinstance(train_seed, bool) or not isinstance(train_seed, int) or train_seed < 0:
+        raise ValueError(f"train_seed must be a non-negative integer, got {train_seed!r}")
+    return f"{model}.seed{train_seed}.pt"
 
 
-def find_weights(model: str, weights: str | os.PathLike | None = None) -> Path:
+def weights_candidates(model: str, train_seed: int | None = None) -> list[Path]:
+    name = weights_name(model, train_seed)
+    return [weights_dir() / name, PACKAGE_WEIGHTS / name]
+
+
+def find_weights(model: str, weights: str | os.PathLike | None = None, train_seed: int | None = None) -> Path:
     """The weights file of `model`: `weights` if given, else the first of the weights directory
-    ($VIOBENCH_WEIGHTS or ~/.cache/viobench/weights) and the package (`viobench/baselines/weights/`).
-    Raises `WeightsNotFound` naming the places looked at and the training command."""
+    ($VIOBENCH_WEIGHTS or ~/.cache/viobench/weights) and the package (`viobench/baselines/weights/`), named by
+    `weights_name(model, train_seed)`. Raises `WeightsNotFound` naming the places looked at and the training
+    command."""
     _check_model(model)
+    if weights is not None and train_seed is not None:
+        raise ValueError("give weights=PATH or train_seed=K, not both")
+    if train_seed is not None:
+        for p in weights_candidates(model, train_seed):
+            if p.is_file():
+                return p
+        looked = ", ".join(str(p) for p in weights_candidates(model, train_seed))
+        raise WeightsNotFound(f"model {model!r} has no weights of training seed {train_seed}: none at {looked}. "
+                              f"Train them with `viobench ablation --seeds {train_seed}` (installs "
+                              f"{weights_dir() / weights_name(model, train_seed)})")
     if weights is not None:
         p = Path(weights).expanduser()
         if not p.is_file():
@@ -90,7 +112,7 @@ def preflight(models: Iterable[str], model_config: dict | None = None) -> list[s
     for m in models:
         if m in LEARNED_MODELS:
             try:
-                find_weights(m, (model_config or {}).get("weights"))
+                find_weights(m, (model_config or {}).get("weights"), (model_config or {}).get("train_seed"))
             except WeightsNotFound as e:
                 problems.append(str(e))
     return problems
@@ -279,10 +301,19 @@ def load_weights(path: str | Path, model: str | None = None, config: dict | None
     return net.to(device), meta
 
 
-def install_weights(src: Path, model: str, dest_dir: Path | None = None) -> Path:
+def weights_provenance(meta: dict) -> dict[str, Any]:
+    """What a record's diagnostics say of the weights a run used: their sha256 and the recipe and training
+    seed that made them (from the sidecar)."""
+    recipe = meta.get("recipe") or {}
+    return {"weights_sha256": meta.get("sha256"), "weights_recipe": recipe.get("name"),
+            "weights_train_seed": recipe.get("seed")}
+
+
+def install_weights(src: Path, model: str, dest_dir: Path | None = None, train_seed: int | None = None) -> Path:
+    """Copy `src` and its sidecar into `dest_dir` (default the weights directory) as `weights_name(...)`."""
     dest_dir = Path(dest_dir) if dest_dir is not None else weights_dir()
     dest_dir.mkdir(parents=True, exist_ok=True)
-    dst = dest_dir / f"{model}.pt"
+    dst = dest_dir / weights_name(model, train_seed)
     _atomic_write_bytes(dst, Path(src).read_bytes())
     _atomic_write_bytes(sidecar_path(dst), sidecar_path(src).read_bytes())
     return dst

@@ -16,16 +16,17 @@ class PeerVio:
     over them from a zero LSTM state and reports the last pair's pose (no covariance).
 
     Config: `weights` (path; default: the weights lookup of `viobench.baselines.training.find_weights`),
-    `device` ("cpu"), `threads` (torch threads, default 1 as for `proposed`; 0 leaves torch's setting)."""
+    `device` ("cpu"), `threads` (torch threads, default 1 as for `proposed`; 0 leaves torch's setting),
+    `train_seed` (None: the installed or shipped weights; K: `<model>.seed<K>.pt`)."""
 
     def __init__(self, model: str = "deepvo", weights: str | None = None, device: str = "cpu",
-                 threads: int | None = 1):
+                 threads: int | None = 1, train_seed: int | None = None):
         from viobench.baselines.learned import find_weights
 
         if model not in PEER_MODELS:
             raise ValueError(f"unknown peer {model!r}; one of {sorted(PEER_MODELS)}")
         self.model_name = model
-        self.weights_path = find_weights(model, weights)  # raises, naming the training command
+        self.weights_path = find_weights(model, weights, None if train_seed is None else int(train_seed))
         self.device, self.threads = device, threads
         self.net: _PeerBase | None = None
 
@@ -66,3 +67,9 @@ class PeerVio:
         pose = prediction_to_pose_vec(out["translation"][0, -1].double(), out["rotation"][0, -1].double(),
                                       self.net.config.euler_seq)
         return Estimate(pose.cpu().numpy(), None)
+
+    def diagnostics(self) -> dict:
+        """The weights this episode used (stored in the record's `diagnostics`)."""
+        from viobench.baselines.learned import weights_provenance
+
+        return weights_provenance(self.meta) if self.net is not None else {}

@@ -43,7 +43,7 @@ model is reset.
 from __future__ import annotations
 
 import numpy as np
-from viobench.baselines.learned import LEARNED_MODELS, find_weights, prepare_image
+from viobench.baselines.learned import LEARNED_MODELS, find_weights, prepare_image, weights_provenance
 
 from viobench.model_api import Estimate, SequenceInfo, register_model
 
@@ -67,7 +67,8 @@ class ProposedVio:
     `imu_time_offset` (0.055 s: the IMU's lag behind the frames, `ImuStateFilter.time_offset`), for
     "branch" `q_scale` (1.0), `cv_q_trans` (0.5 m), `cv_q_rot` (0.02 rad); UKF `alpha` (1e-3), `beta` (2),
     `gamma` (1), `device` ("cpu"), `threads` (torch threads, default 1 so that parallel cells do not
-    oversubscribe the cores; 0 leaves torch's setting)."""
+    oversubscribe the cores; 0 leaves torch's setting), `train_seed` (None: the shipped or installed weights;
+    K: the ablation's run of training seed K, `<model>.seed<K>.pt`)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
@@ -77,7 +78,7 @@ class ProposedVio:
                  gyro_bias_walk: float = 1e-5, gravity_walk: float = 0.01, dropout_q_scale: float = 25.0,
                  imu_time_offset: float = IMU_TIME_OFFSET, alpha: float = 1e-3, beta: float = 2.0,
                  gamma: float = 1.0, device: str = "cpu",
-                 threads: int | None = 1):
+                 threads: int | None = 1, train_seed: int | None = None):
         from viobench.baselines.imu_state import ImuNoise
 
         if model not in PROPOSED_MODELS:
@@ -97,7 +98,8 @@ class ProposedVio:
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
                               float(gravity_walk), float(dropout_q_scale))
         self.model_name = model
-        self.weights_path = find_weights(model, weights)  # raises, naming the training command
+        self.train_seed = None if train_seed is None else int(train_seed)
+        self.weights_path = find_weights(model, weights, self.train_seed)  # raises, naming the training command
         self.mc_samples = None if mc_samples is None else int(mc_samples)
         if r_scale is None:
             r_scale = IMU_R_SCALE if process == "imu" else 1.0
@@ -276,7 +278,7 @@ class ProposedVio:
     def diagnostics(self) -> dict:
         """What the filter did in this episode (stored in the record's `diagnostics`)."""
         d = {"filter": self.process, "mc_samples": self.n, "updates": self.n_updates,
-             "predict_only": self.n_predict_only, "gated": self.n_gated}
+             "predict_only": self.n_predict_only, "gated": self.n_gated, **weights_provenance(self.meta)}
         if self.filter is not None:
             d["imu_windows_empty"] = self.filter.n_no_imu
         else:

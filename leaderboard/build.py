@@ -37,6 +37,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import pandas as pd
 
+from viobench.labels import model_label
 from viobench.protocols import PROTOCOLS, Protocol
 from viobench.tables import DAGGER, METRIC_LABELS, aggregate, records_frame
 
@@ -171,12 +172,12 @@ def build_board(recs: list[Any], reference_model: str | None = DEFAULT_REFERENCE
                 protocol: Protocol | None = None) -> Board:
     """The board of `recs`: the cells of `protocol`, or (None) one group's records, all of one `dataset_label`
     and alignment, on the grid they hold."""
-    recs = sorted(recs, key=lambda r: (r.model["name"], *map(str, record_coords(r)), r.cell_hash))
+    recs = sorted(recs, key=lambda r: (model_label(r.model), *map(str, record_coords(r)), r.cell_hash))
     grid = protocol_grid(protocol) if protocol else observed_grid(recs)
     cells_of = model_cells(recs, grid, protocol_coords(protocol) if protocol else record_coords, METRICS)
     df = records_frame(recs)
     models = sorted(cells_of)
-    by_model = {m: [r for r in recs if r.model["name"] == m] for m in models}
+    by_model = {m: [r for r in recs if model_label(r.model) == m] for m in models}
     ref = reference_model if reference_model in cells_of else None
     fig = Figures(grid, cells_of.get(ref) if ref else None)
     ref = ref if fig.ref is not None else None

@@ -16,6 +16,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from viobench.labels import model_label
 from viobench.protocols import Protocol
 from viobench.tables import CLEAN, condition_label, order_conditions
 
@@ -129,7 +130,7 @@ def model_cells(records: Iterable[Any], grid: Grid, coords: Coords, metrics: Ite
         if xyz is None or xyz[0] not in ci or xyz[1] not in qi or xyz[2] not in si:
             continue
         c, q, s = xyz
-        m = r.model["name"]
+        m = model_label(r.model)
         a = acc.setdefault(m, {"n": np.zeros(shape, int), "failed": np.zeros(shape, bool), "reasons": [],
                                "sum": {k: np.zeros(shape) for k in metrics},
                                "count": {k: np.zeros(shape, int) for k in metrics}})

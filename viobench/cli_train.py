@@ -5,7 +5,8 @@ on the test split, write the ablation table). See docs/TRAINING.md.
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
                    [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--no-install] [--quiet]
     viobench ablation [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
-                      [--device auto|cpu|cuda] [--threads N] [--seed S] [--out DIR] [--train-out DIR]
+                      [--device auto|cpu|cuda] [--threads N] [--seeds 0,1,2] [--corruption none[,all]]
+                      [--corruption-seeds 0[,1,2]] [--raw-root RAW] [--out DIR] [--train-out DIR]
                       [--sequences 04,07,10] [--frames START:STOP] [--jobs N] [--quiet]
 
 torch is imported only when a command runs (building the parser stays light).
@@ -48,40 +49,62 @@ def _train(args: argparse.Namespace) -> int:
 
 def _ablation(args: argparse.Namespace) -> int:
     from viobench.baselines import training as T
-    from viobench.report import write_report
+    from viobench.baselines.learned import install_weights
     from viobench.grid import LocalExecutor, make_cells, run_grid
+    from viobench.report import write_report
+    from viobench.tables import to_markdown
 
+    seeds = _int_list(args.seeds, "--seeds")
+    corruption_seeds = _int_list(args.corruption_seeds, "--corruption-seeds")
+    parent = Path(args.train_out).expanduser() if args.train_out else T.default_out("ablation").parent
     trained = []
-    for m in T.ABLATION_MODELS:
-        try:
-            print(f"{m}: weights {T.find_weights(m)} (skipping training)")
-        except T.WeightsNotFound:
-            out = None if args.train_out is None else Path(args.train_out) / m
-            T.train(m, args.recipe, out, dataset=args.dataset, root=args.root, device=args.device,
-                    epochs=args.epochs, resume=bool(out is not None and (Path(out) / "checkpoint.pt").is_file()),
-                    progress=not args.quiet, threads=args.threads or None, seed=args.seed)
-            trained.append(m)
+    for k in seeds:
+        for m in T.ABLATION_MODELS:
+            try:
+                print(f"{m} (training seed {k}): weights {T.find_weights(m, train_seed=k)} (skipping training)")
+                continue
+            except T.WeightsNotFound:
+                pass
+            out = parent / f"{m}.seed{k}"
+            summary = T.train(m, args.recipe, out, dataset=args.dataset, root=args.root, device=args.device,
+                              epochs=args.epochs, resume=(out / "checkpoint.pt").is_file(), progress=not args.quiet,
+                              install=False, threads=args.threads or None, seed=k)
+            install_weights(Path(summary["weights"]), m, train_seed=k)
+            trained.append(f"{m}.seed{k}")
     seqs = csv_list(args.sequences or "04,07,10")
-    cells = make_cells(T.ABLATION_MODELS, ["none"], sequences=seqs, dataset=args.dataset, root=args.root,
-                       frames=args.frames, progress=not args.quiet)
+    cells = []
+    for k in seeds:
+        cells += make_cells(T.ABLATION_MODELS, csv_list(args.corruption), sequences=seqs, seeds=corruption_seeds,
+                            dataset=args.dataset, root=args.root, raw_root=args.raw_root, frames=args.frames,
+                            model_config={"train_seed": k},
+                            progress=not args.quiet)
     summary = run_grid(cells, args.out, LocalExecutor(args.jobs), progress=not args.quiet)
     for r in summary.failed:
         print(f"failed: {r.cell_id}: {r.status['reason']}", file=sys.stderr)
     rep = write_report(args.out)
     for t in rep.tables:
         if t.name.startswith("ablation"):
-            from viobench.tables import to_markdown
-
             print(to_markdown(t))
     print(f"trained: {', '.join(trained) or 'none'}; report: {Path(args.out) / 'report'}")
     return 1 if summary.failed else 0
 
 
-def _add_shared(p: argparse.ArgumentParser, training: str) -> None:
+def _int_list(text: str, option: str) -> list[int]:
+    try:
+        out = [int(x) for x in csv_list(text)]
+    except ValueError:
+        raise ValueError(f"{option} takes comma-separated non-negative integers, got {text!r}") from None
+    if not out or any(x < 0 for x in out):
+        raise ValueError(f"{option} takes comma-separated non-negative integers, got {text!r}")
+    return list(dict.fromkeys(out))
+
+
+def _add_shared(p: argparse.ArgumentParser, training: str, recipe: str = "cpu") -> None:
     """The options `train` and `ablation` share; `training` says what they train (help text)."""
-    p.add_argument("--recipe", choices=_recipe_choices(), default="cpu",
-                   help=f"recipe for {training}: cpu (reduced resolution and frame subsample, < 1 h on a 2-core "
-                        "CPU; default), ablation (shorter, ~20 min: the ablation's runs) or paper (GPU scale)")
+    p.add_argument("--recipe", choices=_recipe_choices(), default=recipe,
+                   help=f"recipe for {training} (default {recipe}): cpu (reduced resolution and frame subsample, "
+                        "< 1 h on a 2-core CPU), ablation (shorter, ~12 min a run on one core: the ablation's runs) "
+                        "or paper (GPU scale)")
     p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
     p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
                    help="the embedded rendered dataset (default) or a KITTI odometry root (--root)")
@@ -91,7 +114,6 @@ def _add_shared(p: argparse.ArgumentParser, training: str) -> None:
                         "or cuda")
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads (default 0: torch's default, every core; training runs one job at a time)")
-    p.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's, 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -102,6 +124,7 @@ def add_parser(subparsers) -> None:
                         "proposed-vision-only, deepvo, selectfusion-soft or selectfusion-hard")
     _add_shared(p, "training the model")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's, 0)")
     p.add_argument("--sequences", default=None,
                    help="training sequences, comma-separated (default: the recipe's, the paper's training split "
                         "00,01,02,05,06,08,09); the test split is refused")
@@ -116,8 +139,17 @@ def add_parser(subparsers) -> None:
                    help="do not copy the final weights into the weights directory")
     p.set_defaults(func=_train)
 
-    a = subparsers.add_parser("ablation", help="train the missing ablation variants and write the ablation table")
-    _add_shared(a, "training the variants without weights")
+    a = subparsers.add_parser("ablation", help="train the missing ablation variants (every training seed), run "
+                                               "them and write the ablation table")
+    _add_shared(a, "training the variants without weights", recipe="ablation")
+    a.add_argument("--seeds", default="0,1,2",
+                   help="training seeds, comma-separated (default 0,1,2): each variant is trained once per seed "
+                        "(weights <model>.seed<K>.pt) and the table gives mean ± std over them")
+    a.add_argument("--corruption", default="none",
+                   help="conditions to run, comma-separated (default none, the paper's Table 3; e.g. none,all)")
+    a.add_argument("--corruption-seeds", default="0", help="corruption seeds of every cell (default 0; e.g. 0,1,2)")
+    a.add_argument("--raw-root", default=None,
+                   help="a KITTI raw root (IMU and its calibration) for the runs (with --dataset kitti)")
     a.add_argument("--out", default="results-ablation", help="results store + report (default ./results-ablation)")
     a.add_argument("--train-out", default=None, help="parent of the training run folders (default: the cache)")
     a.add_argument("--sequences", default=None, help="test sequences (default 04,07,10)")

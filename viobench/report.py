@@ -13,7 +13,11 @@ mixing two sources or two alignments in one table:
   the relative degradation versus the same model's clean run;
 - severity: the same for the conditions stored at explicit severity levels (`blur@1` .. `blur@5`), when any;
 - ablation (Table 3): rows = the ablation variants (ABLATION) on the clean run; until one of them is
-  stored, a message says so instead of an empty table.
+  stored, a message says so instead of an empty table;
+- ablation over training seeds (`viobench.ablation_table`): for the variants' runs whose config names a
+  `train_seed` (what `viobench ablation` runs), one table per condition with mean ± std over training seeds
+  and a mark where a variant's difference from the full model exceeds the seed-to-seed spread; these runs
+  appear in no other table.
 
 `write_report` builds everything in a temporary folder beside `<out>/report/` and swaps it in with renames,
 so a reader never sees half a report: `<out>/report/tables/*.md|csv|tex`, `<out>/report/plots/*.png|svg`,
@@ -34,6 +38,7 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
+from viobench.ablation_table import seeded_ablation_tables
 from viobench.alignment import CONDITIONING_THRESHOLD
 from viobench.labels import in_paper, paper_level, slug
 from viobench.tables import (CLEAN, CONDITIONED, DIAGNOSTIC_KEYS, HEADLINE, MEAN, METRIC_LABELS, TABLE_METRICS, Cell,
@@ -217,6 +222,11 @@ def build_tables(records: Iterable[Any], model: str | None = None,
     if model is not None and model not in set(df["model"]):
         raise ValueError(f"no records of model {model!r}; stored models: {', '.join(sorted(set(df['model'])))}")
     for ds, al, g in _groups(df):
+        seeded = g[g["train_seed"].notna() & g["base_model"].isin(ABLATION)]
+        g = g.drop(seeded.index)  # the ablation's training-seed runs have their own tables only
+        if g.empty:
+            tables += seeded_ablation_tables(seeded, ds, al, metrics, ABLATION, ABLATION[-1])
+            continue
         b = _Builder(g, metrics)
         suffix = (ds, al)
         where = f"{ds}, {al} alignment"
@@ -252,6 +262,8 @@ def build_tables(records: Iterable[Any], model: str | None = None,
         if any(v in models for v in ABLATION[:-1]):
             rows = [(v, v, CLEAN) for v in variants]
             tables.append(b.table(slug("ablation", *suffix), f"Ablation ({where})", "Variant", rows, ds, al))
+        if not seeded.empty:
+            tables += seeded_ablation_tables(seeded, ds, al, metrics, ABLATION, ABLATION[-1])
     if not any(t.name.startswith("ablation") for t in tables):
         messages.append("Ablation table (paper Table 3): no ablation variant is stored yet (expected models: "
                         + ", ".join(ABLATION[:-1]) + ", and proposed); nothing to show.")

@@ -70,8 +70,10 @@ DIAGNOSTIC_KEYS = ("tracked_ok_fraction", "maps", "imu_init_s", "realtime_factor
 
 
 def records_frame(records: Iterable[Any]) -> pd.DataFrame:
-    """One row per ResultRecord: grid coordinates, dataset source, alignment, status, metrics, files, and the
-    alignment's conditioning (`conditioning_ratio` s2/s1, NaN when not recorded; `ill_conditioned`)."""
+    """One row per ResultRecord: grid coordinates (`model` is `labels.model_label`: the name, plus `.seed<K>`
+    for a training seed; `base_model` the name, `train_seed` K or None), dataset source, alignment, status,
+    metrics, files, and the alignment's conditioning (`conditioning_ratio` s2/s1, NaN when not recorded; `ill_conditioned`)."""
+    from viobench.labels import model_label, train_seed_of
     from viobench.scoring import METRIC_KEYS, ate_rot_ill_conditioned
 
     rows = []
@@ -79,7 +81,8 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
         corr = r.corruption["spec"]
         frames = r.dataset.get("frames") or [None, None]
         row = {"dataset": dataset_label(r), "source": r.dataset.get("source") or "unknown", "alignment": r.alignment,
-               "model": r.model["name"], "corruption": corr,
+               "model": model_label(r.model), "base_model": r.model["name"], "train_seed": train_seed_of(r.model),
+               "corruption": corr,
                "severity": severity_label(corr, r.corruption.get("severity")),
                "condition": condition_label(corr, r.corruption.get("severity")),
                "sequence": r.dataset["sequence"], "seed": r.corruption.get("seed"),
@@ -98,7 +101,7 @@ def records_frame(records: Iterable[Any]) -> pd.DataFrame:
             v = diag.get(k)
             row[k] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
         rows.append(row)
-    cols = ["dataset", "source", "alignment", "model", "corruption", "severity", "condition", "sequence", "seed",
+    cols = ["dataset", "source", "alignment", "model", "base_model", "train_seed", "corruption", "severity", "condition", "sequence", "seed",
             "status",
             "reason", "cell_id", "root", "frame_start", "n_frames", "kitti_file", "tum_file", *METRIC_KEYS,
             "conditioning_ratio", "ill_conditioned", *DIAGNOSTIC_KEYS]
