@@ -83,26 +83,23 @@ def find_weights(model: str, weights: str | os.PathLike | None = None, train_see
     _check_model(model)
     if weights is not None and train_seed is not None:
         raise ValueError("give weights=PATH or train_seed=K, not both")
-    if train_seed is not None:
-        for p in weights_candidates(model, train_seed):
-            if p.is_file():
-                return p
-        looked = ", ".join(str(p) for p in weights_candidates(model, train_seed))
-        raise WeightsNotFound(f"model {model!r} has no weights of training seed {train_seed}: none at {looked}. "
-                              f"Train them with `viobench ablation --seeds {train_seed}` (installs "
-                              f"{weights_dir() / weights_name(model, train_seed)})")
     if weights is not None:
         p = Path(weights).expanduser()
         if not p.is_file():
             raise WeightsNotFound(f"weights file {p} for model {model!r} does not exist; train it with "
                                   f"`{train_command(model)} --out DIR` (writes DIR/{model}.pt)")
         return p
-    for p in weights_candidates(model):
+    candidates = weights_candidates(model, train_seed)
+    for p in candidates:
         if p.is_file():
             return p
-    looked = ", ".join(str(p) for p in weights_candidates(model))
+    looked = ", ".join(str(p) for p in candidates)
+    installs = weights_dir() / weights_name(model, train_seed)
+    if train_seed is not None:
+        raise WeightsNotFound(f"model {model!r} has no weights of training seed {train_seed}: none at {looked}. "
+                              f"Train them with `viobench ablation --seeds {train_seed}` (installs {installs})")
     raise WeightsNotFound(f"model {model!r} is not trained: no weights at {looked}. Train it with "
-                          f"`{train_command(model)}` (installs {weights_dir() / (model + '.pt')}), "
+                          f"`{train_command(model)}` (installs {installs}), "
                           "or pass weights=PATH (viobench run --config weights=PATH)")
 
 
