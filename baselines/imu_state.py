@@ -19,6 +19,11 @@ fixes it), biases 0.
 `time_offset` (s): the IMU clock's lag behind the frames; a sample stamped t is taken as measured at
 t - time_offset. The interval [t0, t1] is then integrated from the samples re-timed so, the last one held
 to t1 (the rest of the interval arrives with the next window; causal). 0 integrates the stamps as given.
+
+Zero-motion update (`zero_motion_update`, opt-in for the models): when `stationary` finds the window's IMU
+still (accelerometer std summed over the axes and the largest gyro rate below `Stationarity`'s thresholds,
+chosen on the training split), the relative pose is also measured as zero (translation and rotation, small
+R), which pins the velocity at a stop (a zero-velocity update, ZUPT) and the gyro bias (zero-rate update).
 """
 
 from __future__ import annotations
@@ -57,6 +62,28 @@ class ImuNoise:
     dropout_q_scale: float = 25.0  # Q inflation over a window without a valid IMU sample
 
 
+@dataclass(frozen=True)
+class Stationarity:
+    """When a frame interval's IMU window counts as standing still, and how firmly zero motion is then measured.
+
+    Thresholds chosen on the training split's real IMU (00, 01, 02, 05, 06, 08, 09; the stamps of the window,
+    as the model gets them): 44 of the 110 standing intervals (< 0.03 m of true motion) are found, and none
+    that moved more than 0.02 m."""
+
+    acc_std: float = 0.03  # m/s^2, per-axis sample std of the accelerometer, summed over the 3 axes
+    gyro_max: float = 0.005  # rad/s, largest absolute rate of any axis
+    min_samples: int = 5
+    sigma_trans: float = 0.01  # m, the zero translation's standard deviation
+    sigma_rot: float = 5e-4  # rad, the zero rotation's
+
+
+def stationary(acc: np.ndarray, gyro: np.ndarray, rule: Stationarity = Stationarity()) -> bool:
+    """Whether these IMU samples (M, 3) each look like a vehicle standing still."""
+    if len(acc) < rule.min_samples or len(gyro) < rule.min_samples:
+        return False
+    return bool(np.asarray(acc).std(axis=0).sum() < rule.acc_std and np.abs(gyro).max() < rule.gyro_max)
+
+
 class ImuStateFilter:
     """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
 
@@ -70,6 +97,8 @@ class ImuStateFilter:
         self.ukf: UnscentedKalmanFilter | None = None
         self.last_sample = None
         self.n_no_imu = 0
+        self.n_zero_motion = 0
+        self.still = False  # whether the last predicted window was stationary
 
     # -------------------------------------------------------------- models
     def _fx(self, x, u):
@@ -110,6 +139,7 @@ class ImuStateFilter:
         """Propagate the state over [t0, t1] with the observation's IMU window."""
         dt = max(t1 - t0, 1e-6)
         ts, acc, gyro = window_samples(obs)
+        self.still = stationary(acc, gyro)
         ts = ts - self.time_offset
         if self.ukf is None:
             self._init_filter(acc)
@@ -145,3 +175,12 @@ class ImuStateFilter:
 
     def skip(self) -> None:
         self.ukf.update(None)
+
+    def zero_motion_update(self, rule: Stationarity = Stationarity()) -> bool:
+        """Measure zero relative motion if the last predicted window was stationary; whether it did."""
+        if not self.still:
+            return False
+        R = np.diag([rule.sigma_trans ** 2] * 3 + [rule.sigma_rot ** 2] * 3)
+        self.ukf.update(np.zeros(6), R=R)
+        self.n_zero_motion += 1
+        return True

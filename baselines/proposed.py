@@ -68,7 +68,8 @@ class ProposedVio:
     "branch" `q_scale` (1.0), `cv_q_trans` (0.5 m), `cv_q_rot` (0.02 rad); UKF `alpha` (1e-3), `beta` (2),
     `gamma` (1), `device` ("cpu"), `threads` (torch threads, default 1 so that parallel cells do not
     oversubscribe the cores; 0 leaves torch's setting), `train_seed` (None: the shipped or installed weights;
-    K: the ablation's run of training seed K, `<model>.seed<K>.pt`)."""
+    K: the ablation's run of training seed K, `<model>.seed<K>.pt`), `zupt` (False: with "imu", also measure
+    zero motion when the IMU window is stationary, `ImuStateFilter.zero_motion_update`)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
@@ -78,7 +79,7 @@ class ProposedVio:
                  gyro_bias_walk: float = 1e-5, gravity_walk: float = 0.01, dropout_q_scale: float = 25.0,
                  imu_time_offset: float = IMU_TIME_OFFSET, alpha: float = 1e-3, beta: float = 2.0,
                  gamma: float = 1.0, device: str = "cpu",
-                 threads: int | None = 1, train_seed: int | None = None):
+                 threads: int | None = 1, train_seed: int | None = None, zupt: bool = False):
         from viobench.baselines.imu_state import ImuNoise
 
         if model not in PROPOSED_MODELS:
@@ -92,7 +93,9 @@ class ProposedVio:
             raise ValueError(f"process must be 'imu' or 'branch', not {process!r}")
         if process == "imu" and vision_only:
             raise ValueError(f"{model} ignores the IMU, so its filter cannot be process='imu'; use 'branch'")
-        self.process = process
+        if zupt and process != "imu":
+            raise ValueError("zupt needs the IMU-state filter (process='imu')")
+        self.process, self.zupt = process, bool(zupt)
         self.imu_time_offset = float(imu_time_offset)
         self.gate = None if gate is None else float(gate)
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
@@ -270,6 +273,8 @@ class ProposedVio:
                     f.update(fused[0], R)
                     self.n_updates += 1
                     zp, Pz = f.output()
+            if self.zupt and f.zero_motion_update():
+                zp, Pz = f.output()
         except UKFNumericalError as e:
             raise RuntimeError(f"UKF numerical failure at frame {int(obs['index'])} ({e})") from e
         self.last = {"fused": fused, "inertial": None}
@@ -281,6 +286,8 @@ class ProposedVio:
              "predict_only": self.n_predict_only, "gated": self.n_gated, **weights_provenance(self.meta)}
         if self.filter is not None:
             d["imu_windows_empty"] = self.filter.n_no_imu
+            if self.zupt:
+                d["zero_motion_updates"] = self.filter.n_zero_motion
         else:
             d["constant_velocity_predictions"] = self.n_cv_predict
         return d

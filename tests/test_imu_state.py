@@ -1,12 +1,14 @@
-"""The shared IMU-state UKF's time offset: re-timed samples integrate the frame interval they were measured in."""
+"""The shared IMU-state UKF: the time offset (re-timed samples integrate the frame interval they were measured in)
+and the zero-motion update at a stop."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from viobench.baselines.imu_state import DR, N, ImuStateFilter
+from viobench.baselines.imu_state import DP, DR, N, V, ImuStateFilter, Stationarity, stationary
 from viobench.baselines.inertial import CameraImuFrames
+from viobench.data import cache, embedded
 from viobench.ukf import SigmaPoints
 
 A = 2.0  # yaw acceleration, rad/s^2: the rate w(t) = A t changes within a frame interval
@@ -40,3 +42,60 @@ def test_time_offset_integrates_the_interval_the_samples_were_measured_in():
 def test_time_offset_is_checked():
     with pytest.raises(ValueError, match="time offset"):
         ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N, 1e-3, 2.0, 1.0), time_offset=float("nan"))
+
+
+# ------------------------------------------------------------------ zero-motion update (ZUPT)
+
+def _still(n: int = 11, acc_std: float = 0.002, gyro_std: float = 2e-4, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    acc = np.array([0.0, 0.0, 9.81]) + rng.normal(0, acc_std, (n, 3))
+    return acc, rng.normal(0, gyro_std, (n, 3))
+
+
+def test_stationary_needs_a_quiet_accelerometer_a_quiet_gyro_and_enough_samples():
+    acc, gyro = _still()
+    assert stationary(acc, gyro)
+    assert not stationary(*_still(acc_std=0.05))  # road vibration
+    assert not stationary(acc, gyro + np.array([0.0, 0.0, 0.01]))  # a slow turn at constant speed
+    assert not stationary(acc[:4], gyro[:4])  # too few samples to tell
+    rule = Stationarity()
+    assert rule.acc_std == 0.03 and rule.gyro_max == 0.005
+
+
+def test_stationary_finds_the_stop_of_real_sequence_07_and_nothing_while_driving():
+    rows = embedded.imu_rows("07")  # 10 intervals a frame, 11 rows each with the shared ends
+    poses = cache._pose_and_calib("07")[0]
+    moved = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    found = np.array([stationary(rows[10 * k + 1:10 * k + 11, :3], rows[10 * k + 1:10 * k + 11, 3:6])
+                      for k in range(len(moved))])
+    assert 30 <= found[(moved < 0.03)].sum() <= 65  # 07 stands still for 65 intervals (661-715, the end)
+    assert found.sum() - found[moved < 0.03].sum() <= 2 and moved[found].max() < 0.1
+
+
+def _stopped_filter(speed: float) -> ImuStateFilter:
+    """A filter told by a network-like measurement (0.1 m std) that it moves forward at `speed` m/s, then
+    given a still IMU window."""
+    f = ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N, 1e-3, 2.0, 1.0))
+    acc, gyro = _still()
+    obs = {"imu_t": np.linspace(1.0, 1.1, 11), "imu": np.c_[acc, gyro], "imu_mask": np.ones(11)}
+    f.predict(obs, 1.0, 1.1)
+    f.update(np.r_[speed * 0.1, 0, 0, 0, 0, 0], np.diag([1e-2] * 3 + [1e-8] * 3))
+    f.predict({**obs, "imu_t": obs["imu_t"] + 0.1}, 1.1, 1.2)
+    return f
+
+
+def test_zero_motion_update_stops_a_filter_that_believes_it_moves():
+    f = _stopped_filter(2.0)
+    v_before = float(np.linalg.norm(f.ukf.x[V]))
+    assert f.still and v_before > 1.0
+    assert f.zero_motion_update()
+    assert float(np.linalg.norm(f.ukf.x[DP])) < 0.01 and float(np.linalg.norm(f.ukf.x[V])) < 0.2 * v_before
+    assert f.n_zero_motion == 1
+
+
+def test_zero_motion_update_leaves_a_moving_window_alone():
+    f = _stopped_filter(2.0)
+    f.still = False  # as `predict` sets it for a window that is not stationary
+    x = f.ukf.x.copy()
+    assert not f.zero_motion_update()
+    np.testing.assert_array_equal(f.ukf.x, x)

@@ -91,6 +91,22 @@ def test_imu_process_needs_the_calibration(weights):
         _episode("proposed", {"weights": str(weights["proposed"]), "process": "kalman"}, stop=2)
 
 
+def test_zupt_measures_zero_motion_only_when_the_imu_stands_still(weights, monkeypatch):
+    from viobench.baselines import imu_state
+
+    cfg = {"weights": str(weights["proposed"]), "mc_samples": 2}
+    base, _ = _episode("proposed", cfg, stop=6)
+    moving, model = _episode("proposed", {**cfg, "zupt": True}, stop=6)
+    assert model.diagnostics()["zero_motion_updates"] == 0  # kitti_mini's 06 drives: nothing to pin
+    np.testing.assert_array_equal(moving.estimated_relative(), base.estimated_relative())
+    monkeypatch.setattr(imu_state, "stationary", lambda acc, gyro, rule=None: True)
+    still, model = _episode("proposed", {**cfg, "zupt": True}, stop=6)
+    assert model.diagnostics()["zero_motion_updates"] == 5
+    assert np.abs(still.estimated_relative()[1:, :3]).max() < 0.05  # measured as standing still
+    with pytest.raises(ValueError, match="zupt"):
+        _episode("proposed", {**cfg, "zupt": True, "process": "branch"}, stop=2)
+
+
 def test_imu_process_gate_skips_outliers(weights):
     _, model = _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2, "gate": 0.0}, stop=6)
     assert model.n_gated == 5 and model.n_updates == 0  # a zero gate rejects every measurement
