@@ -88,11 +88,12 @@ class ImuStateFilter:
     """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
 
     def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise(),
-                 name: str = "IMU-state", time_offset: float = 0.0):
+                 name: str = "IMU-state", time_offset: float = 0.0, stationarity: Stationarity = Stationarity()):
         if not np.isfinite(time_offset) or abs(time_offset) > 1.0:
             raise ValueError(f"imu time offset must be a finite number of seconds within [-1, 1], got {time_offset!r}")
         self.frames, self.points, self.noise, self.name = frames, points, noise, name
         self.time_offset = float(time_offset)
+        self.stationarity = stationarity  # when a window is still, and the zero-motion update's R
         self.zops = RotationStateOps(6, rotvec_blocks=[3])
         self.ukf: UnscentedKalmanFilter | None = None
         self.last_sample = None
@@ -139,7 +140,7 @@ class ImuStateFilter:
         """Propagate the state over [t0, t1] with the observation's IMU window."""
         dt = max(t1 - t0, 1e-6)
         ts, acc, gyro = window_samples(obs)
-        self.still = stationary(acc, gyro)
+        self.still = stationary(acc, gyro, self.stationarity)
         ts = ts - self.time_offset
         if self.ukf is None:
             self._init_filter(acc)
@@ -176,10 +177,11 @@ class ImuStateFilter:
     def skip(self) -> None:
         self.ukf.update(None)
 
-    def zero_motion_update(self, rule: Stationarity = Stationarity()) -> bool:
+    def zero_motion_update(self) -> bool:
         """Measure zero relative motion if the last predicted window was stationary; whether it did."""
         if not self.still:
             return False
+        rule = self.stationarity
         R = np.diag([rule.sigma_trans ** 2] * 3 + [rule.sigma_rot ** 2] * 3)
         self.ukf.update(np.zeros(6), R=R)
         self.n_zero_motion += 1
