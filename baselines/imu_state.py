@@ -20,10 +20,11 @@ fixes it), biases 0.
 t - time_offset. The interval [t0, t1] is then integrated from the samples re-timed so, the last one held
 to t1 (the rest of the interval arrives with the next window; causal). 0 integrates the stamps as given.
 
-Zero-motion update (`zero_motion_update`, opt-in for the models): when `stationary` finds the window's IMU
-still (accelerometer std summed over the axes and the largest gyro rate below `Stationarity`'s thresholds,
-chosen on the training split), the relative pose is also measured as zero (translation and rotation, small
-R), which pins the velocity at a stop (a zero-velocity update, ZUPT) and the gyro bias (zero-rate update).
+Zero-motion update (`zero_motion_update`; `proposed`'s IMU variants call it by default, `ukf-vio` does not):
+when `stationary` finds the window's IMU still (accelerometer std summed over the axes and the largest gyro
+rate below `Stationarity`'s thresholds, chosen on the training split), the relative pose is also measured as
+zero (translation and rotation, small R), which pins the velocity at a stop (a zero-velocity update, ZUPT)
+and the gyro bias (zero-rate update).
 """
 
 from __future__ import annotations
@@ -66,9 +67,9 @@ class ImuNoise:
 class Stationarity:
     """When a frame interval's IMU window counts as standing still, and how firmly zero motion is then measured.
 
-    Thresholds chosen on the training split's real IMU (00, 01, 02, 05, 06, 08, 09; the stamps of the window,
-    as the model gets them): 44 of the 110 standing intervals (< 0.03 m of true motion) are found, and none
-    that moved more than 0.02 m."""
+    Thresholds chosen on the training split's real IMU (00, 01, 02, 05, 06, 08, 09); with the windows the
+    model gets, they find 43 of its 110 standing intervals (< 0.03 m of true motion) and take no moving one
+    as still (`python scripts/zupt_thresholds.py`)."""
 
     acc_std: float = 0.03  # m/s^2, per-axis sample std of the accelerometer, summed over the 3 axes
     gyro_max: float = 0.005  # rad/s, largest absolute rate of any axis

@@ -68,8 +68,9 @@ class ProposedVio:
     "branch" `q_scale` (1.0), `cv_q_trans` (0.5 m), `cv_q_rot` (0.02 rad); UKF `alpha` (1e-3), `beta` (2),
     `gamma` (1), `device` ("cpu"), `threads` (torch threads, default 1 so that parallel cells do not
     oversubscribe the cores; 0 leaves torch's setting), `train_seed` (None: the shipped or installed weights;
-    K: the ablation's run of training seed K, `<model>.seed<K>.pt`), `zupt` (False: with "imu", also measure
-    zero motion when the IMU window is stationary, `ImuStateFilter.zero_motion_update`)."""
+    K: the ablation's run of training seed K, `<model>.seed<K>.pt`), `zupt` (with "imu", also measure zero
+    motion when the IMU window is stationary, `ImuStateFilter.zero_motion_update`; "branch" ignores it; on
+    in the registry's defaults for the IMU variants, off when constructed directly)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
@@ -93,9 +94,8 @@ class ProposedVio:
             raise ValueError(f"process must be 'imu' or 'branch', not {process!r}")
         if process == "imu" and vision_only:
             raise ValueError(f"{model} ignores the IMU, so its filter cannot be process='imu'; use 'branch'")
-        if zupt and process != "imu":
-            raise ValueError("zupt needs the IMU-state filter (process='imu')")
-        self.process, self.zupt = process, bool(zupt)
+        # the zero-motion update pins the IMU state's velocity: the per-frame filter has none, so it ignores it
+        self.process, self.zupt = process, bool(zupt) and process == "imu"
         self.imu_time_offset = float(imu_time_offset)
         self.gate = None if gate is None else float(gate)
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
@@ -310,10 +310,11 @@ _DESCRIPTIONS = {
 }
 
 # the IMU variants' filter, in the registry's defaults: part of every cell's identity, so records of an earlier
-# filter (the first release's per-frame one, config {}; the untimed IMU state, {"process": "imu"}) never match
+# filter (the first release's per-frame one, config {}; the untimed IMU state, {"process": "imu"}; the IMU state
+# without the zero-motion update, no "zupt" key) never match
 # (r_scale stays out: its default depends on `process`)
 FILTER_DEFAULTS = {"process": "imu", "imu_time_offset": IMU_TIME_OFFSET, "acc_noise": IMU_ACC_NOISE,
-                   "gyro_noise": IMU_GYRO_NOISE}
+                   "gyro_noise": IMU_GYRO_NOISE, "zupt": True}
 for _name, _variant in PROPOSED_MODELS.items():
     register_model(_name, requires=() if _variant == "vision_only" else ("imu",),
                    description=_DESCRIPTIONS[_name],

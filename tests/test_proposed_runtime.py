@@ -94,17 +94,25 @@ def test_imu_process_needs_the_calibration(weights):
 def test_zupt_measures_zero_motion_only_when_the_imu_stands_still(weights, monkeypatch):
     from viobench.baselines import imu_state
 
+    from viobench.registry import get_model_entry
+
+    assert get_model_entry("proposed").defaults["zupt"] is True  # on by default, so part of every cell's identity
     cfg = {"weights": str(weights["proposed"]), "mc_samples": 2}
-    base, _ = _episode("proposed", cfg, stop=6)
-    moving, model = _episode("proposed", {**cfg, "zupt": True}, stop=6)
-    assert model.diagnostics()["zero_motion_updates"] == 0  # kitti_mini's 06 drives: nothing to pin
+    base, model = _episode("proposed", {**cfg, "zupt": False}, stop=6)
+    assert not model.zupt and "zero_motion_updates" not in model.diagnostics()
+    moving, model = _episode("proposed", cfg, stop=6)
+    assert model.zupt and model.diagnostics()["zero_motion_updates"] == 0  # kitti_mini's 06 drives: nothing to pin
     np.testing.assert_array_equal(moving.estimated_relative(), base.estimated_relative())
     monkeypatch.setattr(imu_state, "stationary", lambda acc, gyro, rule=None: True)
-    still, model = _episode("proposed", {**cfg, "zupt": True}, stop=6)
+    still, model = _episode("proposed", cfg, stop=6)
     assert model.diagnostics()["zero_motion_updates"] == 5
     assert np.abs(still.estimated_relative()[1:, :3]).max() < 0.05  # measured as standing still
-    with pytest.raises(ValueError, match="zupt"):
-        _episode("proposed", {**cfg, "zupt": True, "process": "branch"}, stop=2)
+    off, model = _episode("proposed", {**cfg, "zupt": False}, stop=6)
+    assert model.filter.n_zero_motion == 0
+    # predict's still-window rule alone leaves more motion than the update pins
+    assert np.abs(still.estimated_relative()[1:, :3]).max() < np.abs(off.estimated_relative()[1:, :3]).max()
+    _, model = _episode("proposed", {**cfg, "process": "branch"}, stop=3)
+    assert not model.zupt  # the per-frame filter has no velocity to pin
 
 
 def test_imu_process_gate_skips_outliers(weights):
