@@ -83,6 +83,7 @@ class Board:
     corruptions: list[str] = field(default_factory=list)
     cells_per_model: int = 0
     left_out: dict[str, list[str]] = field(default_factory=dict)  # relative mCE: corruptions left out, per metric
+    ref_failed: list[str] = field(default_factory=list)  # corruptions every mCE leaves out: the reference failed
 
     @property
     def title(self) -> str:
@@ -230,11 +231,13 @@ def build_board(recs: list[Any], reference_model: str | None = DEFAULT_REFERENCE
                      f"(metrics.alignment_conditioning): their ATE-rot, marked {DAGGER} in the runs table, is an "
                      "artefact of the alignment; see ATE-rot origin")
     names = list(grid.corruptions)
-    left_out = {_SHORT[m]: [c for c, k in zip(names, fig.keep[m]) if not k] for m in fig.keep} if ref else {}
+    left_out = ({_SHORT[m]: [c for c, k, d in zip(names, fig.keep[m], fig.dropped) if not k and not d]
+                 for m in fig.keep} if ref else {})
+    ref_failed = [c for c, d in zip(names, fig.dropped) if d] if ref else []
     return Board(df["dataset"].iloc[0] if not protocol else protocol.dataset, df["source"].iloc[0],
                  protocol.alignment if protocol else df["alignment"].iloc[0], list(grid.sequences),
                  list(grid.conditions), list(grid.seeds), ref, columns(grid, ref), rows, notes, full,
-                 aggregate(df, METRICS), protocol, names, grid.cells_per_model, left_out)
+                 aggregate(df, METRICS), protocol, names, grid.cells_per_model, left_out, ref_failed)
 
 
 def _normalise(r: Any) -> Any:

@@ -49,11 +49,15 @@ def board_caption(b: Any) -> list[str]:
                      "degradation, error - clean error. On ATE-trans and on KITTI t_rel; 100 % = as robust as "
                      f"{b.reference_model}, lower is better; '> {100 * OUT_OF_RANGE:.0f} %': more than "
                      f"{OUT_OF_RANGE:g} x.{one}")
+        if b.ref_failed:
+            lines.append(f"Every mCE leaves out {', '.join(b.ref_failed)}: {b.reference_model} failed a run under "
+                         "each (see the notes), so their CE_c is undefined.")
         gone = [f"{', '.join(cs)} ({m})" for m, cs in b.left_out.items() if cs]
         if gone:
             lines.append(f"Relative mCE leaves out {'; '.join(gone)}: {b.reference_model}'s error does not grow "
                          "under them.")
     else:
-        lines.append("mCE: not computed (the reference model has no complete, successful corrupted runs here).")
+        lines.append("mCE: not computed (the reference model has no complete corrupted runs here, or failed "
+                     "under every corruption).")
     lines.append("'failed': a run failed (see the notes); '-': not run, or too few runs for the figure.")
     return lines

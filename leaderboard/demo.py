@@ -30,7 +30,9 @@ def synthetic_record(model: str, corruption: str, sequence: str, seed: int = 0,
     cell = Cell(model=model, sequence=sequence, corruption=corruption, severity=severity, seed=seed,
                 dataset="embedded", checksum="synthetic", alignment=alignment)
     if fail is not None:
-        return failed_record(cell, fail, "Synthetic")
+        rec = failed_record(cell, fail, "Synthetic")
+        rec.dataset["source"] = source
+        return rec
     rec = failed_record(cell, "x")
     rec.metrics = {**{k: None for k in METRIC_KEYS}, **(metrics or {}), "alignment": alignment,
                    "averaging": "per sequence", "units": {}, "detail": None}

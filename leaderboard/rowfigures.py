@@ -5,8 +5,10 @@
 
 A figure of a row uses the seeds the row has on every sequence for every condition it needs (`ModelCells.
 seeds_with`); a failed cell among them makes it "failed", no such seed makes it "-". mCE (and relative mCE)
-further needs the reference model's cells on the same units, all ok; the relative mCE leaves out the
-corruptions under which the reference's error does not grow (its denominator would be <= 0), per metric.
+further needs the reference model's cells on the same units. A corruption under which the reference failed
+a run (on the seeds it has for every corrupted condition) has no CE_c, so every row's mCE leaves it out
+(`Figures.dropped`); the relative mCE also leaves out the corruptions under which the reference's error
+does not grow (its denominator would be <= 0), per metric.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from viobench.tables import fmt_num
 
-from viobench.leaderboard.stats import Estimate, bootstrap, ce_estimate, fmt_pct, mean_estimate
+from viobench.leaderboard.stats import Estimate, bootstrap, ce_estimate, fmt_pct, grows, mean_estimate
 from viobench.leaderboard.units import Grid, ModelCells
 from viobench.leaderboard.values import MISSING, Column, Value, estimated, failed
 
@@ -40,7 +42,11 @@ class Figures:
         for g in self.groups:                                         # each group's columns within `cols`
             self.pos.append(list(range(pos, pos + len(g))))
             pos += len(g)
-        if ref is not None and not self._ref_seeds(self.cols):   # no seed with every corrupted run ok
+        # per corruption: did the reference fail a run of it? Then CE_c is undefined and mCE leaves it out
+        seeds = ref.seeds_with(self.cols) if ref is not None else []
+        self.dropped = [bool(seeds) and ref.any_failed(self._cols(p), seeds) for p in self.pos]
+        kept = [c for p, d in zip(self.pos, self.dropped) if not d for c in self._cols(p)]
+        if ref is not None and not (kept and self._ref_seeds(kept)):   # no seed with the kept runs all ok
             self.ref = None
         self.keep: dict[str, list[bool]] = {m: self._degrades(m) for m in ("ate_trans_m", "t_rel_pct")}
 
@@ -52,6 +58,9 @@ class Figures:
         if mc.any_failed(conds, seeds):
             return failed()
         return estimated(estimate(mc.table(metric, conds, seeds)), fmt)
+
+    def _cols(self, positions: list[int]) -> list[int]:
+        return [self.cols[i] for i in positions]
 
     def corr_means(self, x: np.ndarray) -> np.ndarray:
         """(..., len(cols)) -> (..., n_corruptions): the mean over each corruption's severities."""
@@ -83,12 +92,15 @@ class Figures:
 
     def _degrades(self, metric: str) -> list[bool]:
         """Per corruption: does the reference's error grow under it (the relative CE's denominator > 0)?"""
-        conds = [self.grid.clean, *self.cols] if self.grid.clean is not None else []
-        seeds = self._ref_seeds(conds)
-        if not seeds or not self.cols:
+        if self.ref is None or self.grid.clean is None:
             return [False] * len(self.groups)
-        e = self.ref.table(metric, conds, seeds).mean(axis=0)
-        return [bool(e[1:][p].sum() - len(p) * e[0] > 0) for p in self.pos]
+        kept = [c for p, d in zip(self.pos, self.dropped) if not d for c in self._cols(p)]
+        seeds = self._ref_seeds([self.grid.clean, *kept])
+        if not seeds:
+            return [False] * len(self.groups)
+        e = self.ref.table(metric, [self.grid.clean, *self.cols], seeds).mean(axis=0)   # nan where dropped
+        return [not d and bool(grows(e[1:][p].sum() - len(p) * e[0], len(p) * e[0]))
+                for p, d in zip(self.pos, self.dropped)]
 
     def family_keep(self, family: str | None) -> list[bool]:
         """Per corruption: is it of `family` (every corruption when None)?"""
@@ -98,10 +110,16 @@ class Figures:
 
     def mce(self, mc: ModelCells, metric: str, relative: bool, family: str | None = None) -> Value:
         """mCE (or relative mCE) over every corruption, or over those of one `family`."""
-        fam = self.family_keep(family)
-        if self.ref is None or not self.cols or (relative and self.grid.clean is None) or not any(fam):
+        use = [f and not d for f, d in zip(self.family_keep(family), self.dropped)]   # the corruptions it averages
+        if self.ref is None or not self.cols or (relative and self.grid.clean is None) or not any(use):
             return Value(MISSING)
-        conds = [self.grid.clean, *self.cols] if relative else list(self.cols)
+        groups, cols, n = [], [], 0
+        for p, u in zip(self.pos, use):
+            if u:
+                groups.append(list(range(n, n + len(p))))
+                cols += self._cols(p)
+                n += len(p)
+        conds = [self.grid.clean, *cols] if relative else cols
         seeds = mc.seeds_with(conds)
         if seeds and mc.any_failed(conds, seeds):
             return failed()
@@ -110,10 +128,10 @@ class Figures:
             return Value(MISSING)
         x, y = mc.table(metric, conds, seeds), self.ref.table(metric, conds, seeds)
         if relative:
-            keep = [k and f for k, f in zip(self.keep[metric], fam)]
-            e = ce_estimate(x[:, 1:], y[:, 1:], self.pos, x[:, 0], y[:, 0], keep, self.clusters)
+            keep = [k for k, u in zip(self.keep[metric], use) if u]
+            e = ce_estimate(x[:, 1:], y[:, 1:], groups, x[:, 0], y[:, 0], keep, self.clusters)
         else:
-            e = ce_estimate(x, y, self.pos, keep=None if family is None else fam, clusters=self.clusters)
+            e = ce_estimate(x, y, groups, clusters=self.clusters)
         return estimated(e, fmt_pct)
 
     def rank_units(self, mc: ModelCells) -> np.ndarray:

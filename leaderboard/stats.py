@@ -36,6 +36,15 @@ SEED = 0
 LEVEL = 0.95
 ALPHA = 0.05             # the paired test's level: p >= ALPHA shares the rank above
 OUT_OF_RANGE = 10.0      # a ratio above 10 x is written "> 1000 %"
+# a relative CE's denominator, sum_s (Eref_s - Eref_clean), counts as positive only above this fraction of
+# sum_s Eref_clean: runs whose error equals the clean one but for the last bits (a model that reads no IMU,
+# under an IMU fault) must not give a ratio to rounding noise
+GROWTH_RTOL = 1e-9
+
+
+def grows(degradation: np.ndarray, clean_sum: np.ndarray) -> np.ndarray:
+    """Where a reference's summed degradation is positive beyond rounding (`GROWTH_RTOL`)."""
+    return np.asarray(degradation) > GROWTH_RTOL * np.abs(np.asarray(clean_sum))
 
 
 @dataclass(frozen=True)
@@ -110,7 +119,8 @@ def ce_estimate(model: np.ndarray, ref: np.ndarray, groups: list[list[int]], mod
     CE_c = sum_s E_s,c / sum_s Eref_s,c, each E the mean over the units; mCE = the mean of CE_c over the
     corruptions `keep` marks (default all). With `model_clean` and `ref_clean` (n_units,) it is the relative
     mCE: CE_c = sum_s (E_s,c - E_clean) / sum_s (Eref_s,c - Eref_clean). A corruption whose denominator is
-    not positive makes the value undefined (None at the point; no interval where it happens in a resample).
+    not positive (for the relative mCE: not above rounding, `grows`) makes the value undefined (None at the
+    point; no interval where it happens in a resample).
     `clusters`: the units' sequence clusters, as in `bootstrap`."""
     model, ref = np.asarray(model, float), np.asarray(ref, float)
     keep_ = np.ones(len(groups), bool) if keep is None else np.asarray(keep, bool)
@@ -123,10 +133,13 @@ def ce_estimate(model: np.ndarray, ref: np.ndarray, groups: list[list[int]], mod
         m, r = model[idx].mean(axis=1), ref[idx].mean(axis=1)        # (k, n_columns): the unit means
         num = np.stack([m[:, g].sum(axis=1) for g in groups], axis=1)  # (k, n_corruptions): sums over severities
         den = np.stack([r[:, g].sum(axis=1) for g in groups], axis=1)
+        pos = den > 0
         if relative:
             num = num - sizes * np.asarray(model_clean, float)[idx].mean(axis=1)[:, None]
-            den = den - sizes * np.asarray(ref_clean, float)[idx].mean(axis=1)[:, None]
-        ce = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+            clean = sizes * np.asarray(ref_clean, float)[idx].mean(axis=1)[:, None]
+            den = den - clean
+            pos = grows(den, clean)
+        ce = np.where(pos, num / np.where(pos, den, 1.0), np.nan)
         return ce[:, keep_].mean(axis=1)
 
     return bootstrap(stat, len(model), clusters)

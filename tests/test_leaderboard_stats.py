@@ -71,6 +71,46 @@ def test_mce_and_relative_mce_equal_a_hand_computation():
     assert any("sum over c's severities" in line for line in b.caption())
 
 
+def test_a_corruption_the_reference_failed_under_is_left_out_of_every_mce():
+    """ImageNet-C's CE_c needs the reference's error under c: where the reference failed a run, CE_c is undefined,
+    so the board's mCE is the mean over the other corruptions (for every row), named in the caption."""
+    recs = toy_store()
+    recs += [synthetic_record("mine", "fog", q, 0, {"ate_trans_m": 9.0, "t_rel_pct": 9.0}, severity=s,
+                              source="kitti") for q in ("04", "07") for s in SEV]
+    recs += [synthetic_record("stereo-vo", "fog", q, 0, {"ate_trans_m": 3.0, "t_rel_pct": 3.0}, severity=s,
+                              source="kitti") for q in ("04", "07") for s in SEV if (q, s) != ("07", 4)]
+    recs.append(synthetic_record("stereo-vo", "fog", "07", 0, severity=4, source="kitti", fail="lost track"))
+    (b,) = build_boards(recs)
+    assert sorted(b.corruptions) == ["blur", "fog", "imu_noise"] and b.ref_failed == ["fog"]
+    mine, ref = rows_of(b)["mine"].values, rows_of(b)["stereo-vo"].values
+    # as in the hand computation above, over blur and imu_noise only: fog (9 against 3, CE 3) would change it
+    assert mine["mce"].value == pytest.approx(1.5125, rel=1e-12)
+    assert mine["rmce"].value == pytest.approx(23 / 12, rel=1e-12)
+    assert mine["mce_t_rel"].value == pytest.approx(3.025, rel=1e-12)
+    assert ref["mce"].text == "100.0" and ref["rmce"].text == "100.0"
+    assert any(line.startswith("Every mCE leaves out fog: stereo-vo failed") for line in b.caption())
+    assert not any("Relative mCE leaves out" in line and "fog" in line for line in b.caption())
+    # a reference that failed under every corruption leaves no mCE
+    recs = [r for r in recs if not (r.model["name"] == "stereo-vo" and r.corruption["spec"] != "none"
+                                    and r.cell["sequence"] == "07" and r.corruption["severity"] == 4)]
+    recs += [synthetic_record("stereo-vo", c, "07", 0, severity=4, source="kitti", fail="lost track")
+             for c in ("blur", "fog", "imu_noise")]
+    (b,) = build_boards(recs)
+    assert b.reference_model is None and rows_of(b)["mine"].values["mce"].text == "-"
+    assert any(line.startswith("mCE: not computed") for line in b.caption())
+
+
+def test_a_reference_at_its_clean_error_but_for_rounding_does_not_grow():
+    """A reference whose error under a corruption equals its clean error but for the last bits (stereo-vo under
+    an IMU fault) is left out of the relative mCE instead of dividing by rounding noise."""
+    recs = [r for r in toy_store() if not (r.model["name"] == "stereo-vo" and r.corruption["spec"] == "imu_noise")]
+    recs += [synthetic_record("stereo-vo", "imu_noise", q, 0, {"ate_trans_m": 2.0 * (1 + 2e-15), "t_rel_pct": 2.0},
+                              severity=s, source="kitti") for q in ("04", "07") for s in SEV]
+    (b,) = build_boards(recs)
+    assert rows_of(b)["mine"].values["rmce"].value == pytest.approx(0.5, rel=1e-12)  # blur alone (see above)
+    assert any(line.startswith("Relative mCE leaves out imu_noise (ATE-trans)") for line in b.caption())
+
+
 def oracle_mce(records, model: str, ref: str, relative: bool) -> float:
     """ImageNet-C's (relative) mCE by a plain loop over the records of a complete grid."""
     mean: dict = {}
