@@ -45,8 +45,8 @@ class Figures:
         # per corruption: did the reference fail a run of it? Then CE_c is undefined and mCE leaves it out
         seeds = ref.seeds_with(self.cols) if ref is not None else []
         self.dropped = [bool(seeds) and ref.any_failed(self._cols(p), seeds) for p in self.pos]
-        kept = [c for p, d in zip(self.pos, self.dropped) if not d for c in self._cols(p)]
-        if ref is not None and not (kept and self._ref_seeds(kept)):   # no seed with the kept runs all ok
+        self.kept = [c for p, d in zip(self.pos, self.dropped) if not d for c in self._cols(p)]
+        if ref is not None and not (self.kept and self._ref_seeds(self.kept)):   # no seed with the kept runs all ok
             self.ref = None
         self.keep: dict[str, list[bool]] = {m: self._degrades(m) for m in ("ate_trans_m", "t_rel_pct")}
 
@@ -94,8 +94,7 @@ class Figures:
         """Per corruption: does the reference's error grow under it (the relative CE's denominator > 0)?"""
         if self.ref is None or self.grid.clean is None:
             return [False] * len(self.groups)
-        kept = [c for p, d in zip(self.pos, self.dropped) if not d for c in self._cols(p)]
-        seeds = self._ref_seeds([self.grid.clean, *kept])
+        seeds = self._ref_seeds([self.grid.clean, *self.kept])
         if not seeds:
             return [False] * len(self.groups)
         e = self.ref.table(metric, [self.grid.clean, *self.cols], seeds).mean(axis=0)   # nan where dropped
