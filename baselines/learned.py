@@ -306,6 +306,20 @@ def weights_provenance(meta: dict) -> dict[str, Any]:
             "weights_train_seed": recipe.get("seed")}
 
 
+def current_weights_sha256(model: str, config: dict | None = None) -> str | None:
+    """The sha256 (from the sidecar) of the weights a run of `model` with `config` would load now; None for a
+    model that is not learned or has no weights (its run fails and says so)."""
+    if model not in LEARNED_MODELS:
+        return None
+    config = config or {}
+    seed = config.get("train_seed")
+    try:
+        path = find_weights(model, config.get("weights"), None if seed is None else int(seed))
+        return _read_sidecar(path, FORMAT).get("sha256")
+    except (WeightsNotFound, CheckpointError, ValueError):
+        return None
+
+
 def install_weights(src: Path, model: str, dest_dir: Path | None = None, train_seed: int | None = None) -> Path:
     """Copy `src` and its sidecar into `dest_dir` (default the weights directory) as `weights_name(...)`."""
     dest_dir = Path(dest_dir) if dest_dir is not None else weights_dir()

@@ -108,6 +108,7 @@ class Recipe:
     seed: int = 0
     checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
     mirror: float = 0.0  # probability that a training window is mirrored left-right (`training_data.mirror`)
+    worlds: int = 1  # procedural worlds per training sequence (embedded only; > 1 adds extra rendered worlds)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):
@@ -115,6 +116,8 @@ class Recipe:
             raise ValueError(f"recipe keep must be 'best' or 'last', got {self.keep!r}")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"recipe mirror is a probability in [0, 1], got {self.mirror!r}")
+        if not isinstance(self.worlds, int) or self.worlds < 1:
+            raise ValueError(f"recipe worlds must be an integer >= 1, got {self.worlds!r}")
 
     def replace(self, **kw) -> Recipe:
         kw = {k: v for k, v in kw.items() if v is not None}
@@ -125,12 +128,15 @@ class Recipe:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["sequences"] = list(self.sequences)
+        if d["worlds"] == 1:  # the default: kept out, so checkpoints and sidecars from before it still match
+            del d["worlds"]
         return d
 
 
 RECIPES = {
-    # the CPU recipe: 10 x 7200 pairs (4500 steps of 16) at 96 x 320, < 1 h on one core (docs/TRAINING.md)
-    "cpu": Recipe(epochs=10, pairs_per_epoch=7200, mirror=0.5),
+    # the CPU recipe: 10 x 7200 pairs (4500 steps of 16) at 96 x 320 from 2 worlds per training sequence,
+    # < 1 h on one core (docs/TRAINING.md)
+    "cpu": Recipe(epochs=10, pairs_per_epoch=7200, mirror=0.5, worlds=2),
     # the ablation recipe (Table 3 variants x 3 training seeds): 5 x 3200 pairs (1000 steps), ~11 min a run
     # on one core beside a second run (docs/TRAINING.md)
     "ablation": Recipe(name="ablation", epochs=5, pairs_per_epoch=3200, mirror=0.5),
@@ -201,7 +207,7 @@ def validate(adapter: _Adapter, data: TrainingData, recipe: Recipe, device, batc
     adapter.net.eval()
     L = seq_len_of(adapter.cfg)
     per_seq: dict[str, dict] = {}
-    for name in data.seqs:
+    for name in data.val_names:
         n = data.length(name)
         _, (v0, v1) = split_frames(n, recipe.val_fraction, L, recipe.val_frames)
         ks = list(range(v0 + 1, v1))
@@ -256,13 +262,14 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
           dataset: str = "embedded", root: str | None = None, device: str = "auto", resume: bool = False,
           epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
           sequences: list[str] | None = None, progress: bool = True, install: bool = True,
-          threads: int | None = 1, seed: int | None = None, prefetch: bool = True) -> dict:
+          threads: int | None = 1, seed: int | None = None, prefetch: bool = True, worlds: int | None = None) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
     `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
     `max_steps` stops after that many optimiser steps in total (tests; the checkpoint then allows resuming).
     `threads`: torch.set_num_threads (default 1; None leaves it). `seed` replaces the recipe's training seed.
-    `prefetch` builds each batch in a background thread while the previous one trains (same batches)."""
+    `prefetch` builds each batch in a background thread while the previous one trains (same batches).
+    `worlds` replaces the recipe's number of procedural worlds per training sequence."""
     import torch
     from tqdm import tqdm
 
@@ -271,7 +278,10 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         if recipe not in RECIPES:
             raise ValueError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
         recipe = RECIPES[recipe]
-    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed)
+    if dataset != "embedded" and worlds is None and recipe.worlds > 1:
+        worlds = 1  # a KITTI root has one world: the recipe's extra rendered worlds do not exist there
+    recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed,
+                            worlds=worlds)
     from viobench.data.embedded import SPLITS
 
     leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))
@@ -296,7 +306,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
     L = seq_len_of(cfg)
     data = TrainingData(recipe.sequences, (cfg.image_width, cfg.image_height), L, dataset=dataset, root=root,
-                        cache=True)
+                        cache=True, worlds=recipe.worlds)
     index = training_index(data, recipe, L)
     steps_per_epoch = math.ceil(len(index) / recipe.batch_size)
     total_steps = steps_per_epoch * recipe.epochs

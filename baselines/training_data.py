@@ -25,6 +25,11 @@ IMU_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0], np.float32)
 POSE_MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
 
 
+def world_key(name: str, world: int) -> str:
+    """The training data's key of sequence `name` in extra world `world` (world 0 keeps the plain name)."""
+    return name if not world else f"{name}.w{int(world)}"
+
+
 def imu_only(corruption: str) -> bool:
     """True when every part of a corruption string acts on the IMU alone (its images stay clean)."""
     from viobench.corruptions.compose import parse_corruption
@@ -39,17 +44,30 @@ class TrainingData:
 
     `window(name, k, corruption, seed)` -> dict images (L+1, h, w) uint8 (frames k-L .. k; `collate`
     makes them float32 in [0, 1]), imu (L, K, 6) float32, imu_mask (L, K) float32, target (L, 6) float64
-    (gt relative poses: translation, rotation vector), valid (L+1,)."""
+    (gt relative poses: translation, rotation vector), valid (L+1,).
+
+    `worlds` > 1 (embedded only) adds extra procedural worlds along the same poses (`world_key(name, w)`,
+    `viobench.data.cache.world_root`): training windows come from every world, validation (`val_names`)
+    from world 0 only."""
 
     def __init__(self, sequences: Iterable[str], size: tuple[int, int], seq_len: int = 1,
-                 dataset: str = "embedded", root: str | None = None, cache: bool = True):
+                 dataset: str = "embedded", root: str | None = None, cache: bool = True, worlds: int = 1):
         from viobench.data import open_sequence
 
         self.size, self.L = (int(size[0]), int(size[1])), int(seq_len)
         self.root = None if dataset == "embedded" else root
         if dataset == "kitti" and root is None:
             raise ValueError("--dataset kitti needs --root")
+        if int(worlds) < 1:
+            raise ValueError(f"worlds must be >= 1, got {worlds}")
+        if int(worlds) > 1 and dataset != "embedded":
+            raise ValueError(f"worlds={worlds}: extra rendered worlds exist only for the embedded dataset, "
+                             "not for a KITTI root (use worlds=1)")
+        sequences = list(sequences)
+        self.val_names = sequences
         self.seqs = {n: open_sequence(n, root=self.root, progress=True) for n in sequences}
+        for w in range(1, int(worlds)):
+            self.seqs.update({world_key(n, w): open_sequence(n, progress=True, world=w) for n in sequences})
         for n, s in self.seqs.items():
             if s.poses is None:
                 raise ValueError(f"training sequence {n} has no ground-truth poses")

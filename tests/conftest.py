@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -12,6 +14,9 @@ DATA = Path(__file__).parent / "data"
 
 # Tests never touch the user's real cache: the embedded dataset renders into a temporary root, once.
 _CACHE = Path(tempfile.mkdtemp(prefix="viobench-test-cache-"))
+# ... and removes it at exit: a session renders about 1 GB there (VIOBENCH_KEEP_TEST_CACHE=1 keeps it)
+if not os.environ.get("VIOBENCH_KEEP_TEST_CACHE"):
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ["VIOBENCH_DATA"] = str(_CACHE)
 # ... nor the user's trained weights: learned models find none unless a test gives them some.
 os.environ["VIOBENCH_WEIGHTS"] = str(_CACHE / "weights")

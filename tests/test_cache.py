@@ -209,3 +209,33 @@ def test_default_root_honours_the_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("VIOBENCH_DATA")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert cache.default_root() == tmp_path / "xdg" / "viobench" / "kitti"
+
+
+@pytest.mark.slow
+def test_an_extra_world_is_other_scenery_along_the_same_poses_with_camera_0_only(prepared_04):
+    root1 = cache.world_root(1, prepared_04)
+    assert root1 == prepared_04 / "worlds" / "1" and cache.world_root(0, prepared_04) == prepared_04
+    res = cache.prepare_sequence("04", root1, jobs=2, progress=False, world=1)
+    assert res.status in ("prepared", "already prepared")
+    m = json.loads(cache.manifest_path(root1, "04").read_text())
+    assert m["world_seed"] == cache.WORLD_SEED + 4 + cache.WORLD_STRIDE and m["world"] == 1 and m["cameras"] == [0]
+    assert cache.is_prepared(root1, "04", 1) and not cache.is_prepared(root1, "04", 0)
+    assert cache.is_prepared(prepared_04, "04", 0) and not cache.is_prepared(prepared_04, "04", 1)
+    s0, s1 = load_sequence(prepared_04, "04"), load_sequence(root1, "04")
+    assert s1.cameras == (0,) and s1.source.kind == "embedded-rendered"
+    np.testing.assert_array_equal(s1.poses, s0.poses)
+    np.testing.assert_array_equal(s1.timestamps, s0.timestamps)
+    np.testing.assert_array_equal(s1.imu.acc, s0.imu.acc)
+    np.testing.assert_array_equal(s1.imu.gyro, s0.imu.gyro)
+    a, b = s0.image(100, 0).astype(int), s1.image(100, 0).astype(int)
+    assert a.shape == b.shape and np.abs(a - b).mean() > 10  # another street, not the same pixels
+    assert cache.prepare_sequence("04", root1, progress=False, world=1).status == "already prepared"
+
+
+def test_bad_worlds_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="world must be >= 0"):
+        cache.prepare_sequence("04", tmp_path, progress=False, world=-1)
+    from viobench.data import open_sequence
+
+    with pytest.raises(ValueError, match="only for the embedded dataset"):
+        open_sequence("06", root=MINI, world=1)

@@ -271,3 +271,31 @@ def test_a_really_read_only_store(tmp_path):
         for p in [base, out, *out.rglob("*")]:
             p.chmod(p.stat().st_mode | stat.S_IWUSR | stat.S_IXUSR)
         shutil.rmtree(base)
+
+
+def test_a_stored_cell_that_ran_other_weights_is_run_again(tmp_path):
+    """Weights are not part of a cell's identity, so the grid compares each stored learned-model record's
+    weights_sha256 with the weights the model would load now (here the package's shipped `proposed`)."""
+    from viobench.baselines.learned import _read_sidecar, FORMAT, find_weights
+    from viobench.cells import Cell
+    from viobench.grid import stale_weights
+    from viobench.leaderboard.demo import synthetic_record
+    from viobench.store import ResultStore
+
+    shipped = _read_sidecar(find_weights("proposed"), FORMAT)["sha256"]
+    cells, recs = [], []
+    for seq, model, ran in (("04", "proposed", "0" * 64), ("07", "proposed", shipped), ("10", "stereo-vo", "0" * 64),
+                            ("04", "proposed-vision-only", "0" * 64)):
+        rec = synthetic_record(model, "none", seq)
+        rec.diagnostics = {"weights_sha256": ran}
+        recs.append(rec)
+        cells.append(Cell(model=model, sequence=seq, dataset="embedded", checksum="synthetic"))
+    failed = synthetic_record("proposed", "all", "04", fail="diverged")
+    cells.append(Cell(model="proposed", sequence="04", corruption="all", dataset="embedded", checksum="synthetic"))
+    with ResultStore(tmp_path / "res") as store:
+        for r in recs + [failed]:
+            store.add(r)
+        assert all(store.has(c.hash) for c in cells)
+        # stale: only proposed on 04 (other weights); 07 ran the shipped ones, stereo-vo has no weights,
+        # the untrained vision-only variant has none to compare with, a failed record names none
+        assert [(c.model, c.sequence) for c in stale_weights(cells, store)] == [("proposed", "04")]

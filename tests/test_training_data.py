@@ -97,3 +97,33 @@ def test_prefetched_batches_equal_the_direct_ones(data):
     np.testing.assert_array_equal(late[0][1]["images"], direct[2][1]["images"])
     np.testing.assert_array_equal(direct[1][1]["images"][0], D.collate([D.mirror(data.window("06", 11))])["images"][0])
     assert np.array_equal(direct[1][1]["images"][0, :, :, ::-1], D.collate([data.window("06", 11)])["images"][0])
+
+
+def test_extra_worlds_are_refused_where_they_do_not_exist():
+    with pytest.raises(ValueError, match="only for the embedded dataset"):
+        D.TrainingData(["06"], (96, 32), 1, dataset="kitti", root=str(MINI), worlds=2)
+    with pytest.raises(ValueError, match="worlds must be >= 1"):
+        D.TrainingData(["06"], (96, 32), 1, dataset="kitti", root=str(MINI), worlds=0)
+    from viobench.baselines.training import RECIPES, Recipe
+
+    with pytest.raises(ValueError, match="worlds must be an integer >= 1"):
+        Recipe(worlds=0)
+    assert "worlds" not in Recipe().to_dict()  # the default leaves old sidecars matching
+    assert RECIPES["cpu"].to_dict()["worlds"] == 2 and "worlds" not in RECIPES["ablation"].to_dict()
+
+
+@pytest.mark.slow
+def test_a_second_world_doubles_the_scenery_not_the_motion(prepared_04):
+    from viobench.baselines.training import RECIPES
+
+    data = D.TrainingData(["04"], (96, 32), 1, worlds=2)
+    assert list(data.seqs) == ["04", D.world_key("04", 1)] == ["04", "04.w1"] and data.val_names == ["04"]
+    recipe = RECIPES["cpu"].replace(pairs_per_epoch=40, sequences=("04",))
+    idx = D.training_index(data, recipe, 1)
+    by_world = {key: [k for n, k in idx if n == key] for key in data.seqs}
+    assert len(by_world["04"]) == len(by_world["04.w1"]) == 20  # the epoch's pairs shared by the worlds
+    assert by_world["04"] != by_world["04.w1"]  # each world's subsample has its own phase
+    a, b = data.window("04", 120), data.window("04.w1", 120)
+    for key in ("imu", "imu_mask", "target", "valid"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert np.abs(a["images"].astype(int) - b["images"]).mean() > 10

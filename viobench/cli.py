@@ -14,12 +14,15 @@ def _data_prepare(args: argparse.Namespace) -> int:
     from viobench.data import cache, embedded
 
     names = embedded.resolve_names(args.sequences, args.split)
-    root = Path(args.root) if args.root else cache.default_root()
-    print(f"embedded dataset root: {root}")
+    if args.world < 0:
+        raise ValueError(f"--world must be >= 0, got {args.world}")
+    root = cache.world_root(args.world, Path(args.root) if args.root else None)
+    print(f"embedded dataset root: {root}" + (f" (extra training world {args.world})" if args.world else ""))
     for name in names:
-        r = cache.prepare_sequence(name, root, jobs=args.jobs, progress=not args.quiet, force=args.force)
+        r = cache.prepare_sequence(name, root, jobs=args.jobs, progress=not args.quiet, force=args.force,
+                                   world=args.world)
         if r.status == "prepared":
-            print(f"{name}: prepared {r.frames} frames x {len(cache.RENDERED_CAMERAS)} cameras in {r.seconds:.1f} s "
+            print(f"{name}: prepared {r.frames} frames x {len(cache.world_cameras(args.world))} cameras in {r.seconds:.1f} s "
                   f"({r.rendered} images rendered, {r.reused} reused)")
         elif r.status == "skipped":
             print(f"{name}: skipped: {r.message}")
@@ -127,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--split", choices=["train", "test", "all"], help="the paper's split")
     p.add_argument("--root", help="where to write the rendered root (default: the user cache)")
     p.add_argument("--jobs", type=int, default=0, help="render processes (default: one per CPU, at most 8)")
+    p.add_argument("--world", type=int, default=0,
+                   help="0: the benchmark's world (default); N >= 1: an extra training world along the same poses, "
+                        "camera 0 only, into <root>/worlds/N (for `viobench train --worlds`)")
     p.add_argument("--force", action="store_true", help="re-render even if the cache is complete")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_data_prepare)

@@ -3,7 +3,8 @@ on the test split, write the ablation table). See docs/TRAINING.md.
 
     viobench train --model M [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
-                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--no-install] [--quiet]
+                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--worlds N] [--no-install]
+                   [--quiet]
     viobench ablation [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                       [--device auto|cpu|cuda] [--threads N] [--seeds 0,1,2] [--corruption none[,all]]
                       [--corruption-seeds 0[,1,2]] [--raw-root RAW] [--out DIR] [--train-out DIR]
@@ -35,7 +36,8 @@ def _train(args: argparse.Namespace) -> int:
     summary = T.train(args.model, args.recipe, args.out, dataset=args.dataset, root=args.root, device=args.device,
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
                       sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
-                      install=not args.no_install, threads=args.threads or None, seed=args.seed)
+                      install=not args.no_install, threads=args.threads or None, seed=args.seed,
+                      worlds=args.worlds)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -137,6 +139,10 @@ def add_parser(subparsers) -> None:
                         "(e.g. none,imu_noise,blur; default: the recipe's)")
     p.add_argument("--no-install", action="store_true",
                    help="do not copy the final weights into the weights directory")
+    p.add_argument("--worlds", type=int, default=None,
+                   help="procedural worlds per training sequence (embedded only; default: the recipe's, 1): N > 1 "
+                        "also trains on N-1 extra renders of the training poses (camera 0, rendered on first use, "
+                        "`viobench data prepare --split train --world K`); validation stays on world 0")
     p.set_defaults(func=_train)
 
     a = subparsers.add_parser("ablation", help="train the missing ablation variants (every training seed), run "

@@ -151,6 +151,27 @@ class LocalExecutor:
 
 
 # ===================================================================== the grid
+def stale_weights(cells: Iterable[Cell], store) -> list[Cell]:
+    """Stored cells of learned models whose record names other weights (`diagnostics.weights_sha256`) than
+    the ones the model would load now: the weights are not part of a cell's identity, so without this a
+    rerun after retraining (or a package update) would keep the old results."""
+    from viobench.baselines.learned import current_weights_sha256
+
+    now: dict[str, str | None] = {}
+    out = []
+    for c in cells:
+        key = repr((c.model, c.model_config.get("weights"), c.model_config.get("train_seed")))
+        if key not in now:
+            now[key] = current_weights_sha256(c.model, c.model_config)
+        if now[key] is None:
+            continue
+        rec = store.get(c.hash)
+        ran = (rec.diagnostics or {}).get("weights_sha256") if rec is not None and rec.ok else None
+        if ran is not None and ran != now[key]:
+            out.append(c)
+    return out
+
+
 @dataclass
 class GridSummary:
     """What `run_grid` did: records made this run, cells skipped as already stored, and store problems."""
@@ -194,8 +215,12 @@ def run_grid(cells: Iterable[Cell], out: str | Path, executor: Executor | None =
     try:
         with ResultsLock(out, wait=wait), ResultStore(out) as store:
             stored = store.hashes(ok_only=retry_failed)
-            todo = [c for c in unique if c.hash not in stored]
-            skipped = [c for c in unique if c.hash in stored]
+            stale = {c.hash for c in stale_weights([c for c in unique if c.hash in stored], store)}
+            todo = [c for c in unique if c.hash not in stored or c.hash in stale]
+            skipped = [c for c in unique if c.hash in stored and c.hash not in stale]
+            if stale:
+                print(f"{len(stale)} stored cell(s) ran other weights than the ones their model loads now "
+                      "(retrained or updated): running them again", file=sys.stderr)
             tqdm.monitor_interval = 0  # no monitor thread: workers are forked
             bar = tqdm(total=len(todo), desc="viobench run", unit="cell", disable=not progress or not todo,
                        dynamic_ncols=True, file=sys.stderr)

@@ -29,7 +29,9 @@ from viobench.geometry import kitti_rows_to_poses
 
 FORMAT_VERSION = 1
 WORLD_SEED = 20261214  # the world of sequence XX is built with seed WORLD_SEED + int(XX)
+WORLD_STRIDE = 1000  # extra world w of sequence XX: seed WORLD_SEED + int(XX) + WORLD_STRIDE * w
 RENDERED_CAMERAS = (0, 1)  # gray left and right; the colour cameras 2 and 3 are not rendered
+EXTRA_WORLD_CAMERAS = (0,)  # extra worlds are training data for monocular-pair models: camera 0 only
 IMAGE_SIZE = {"00": (1241, 376), "01": (1241, 376), "02": (1241, 376), "03": (1242, 375)} | {
     s: (1226, 370) for s in ("04", "05", "06", "07", "08", "09", "10")}
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
@@ -43,6 +45,24 @@ def default_root() -> Path:
         return Path(env).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or "~/.cache"
     return Path(base).expanduser() / "viobench" / "kitti"
+
+
+def world_seed(name: str, world: int = 0) -> int:
+    """The seed of a sequence's procedural world: world 0 is the benchmark's; w >= 1 are training-only extras."""
+    if int(world) < 0:
+        raise ValueError(f"world must be >= 0, got {world}")
+    return WORLD_SEED + int(name) + WORLD_STRIDE * int(world)
+
+
+def world_root(world: int = 0, base: Path | None = None) -> Path:
+    """Where world `world` is rendered: the cache root for 0, a KITTI-layout root `<root>/worlds/<w>` for the
+    extras (inside the cache, so removing the cache removes them)."""
+    base = Path(base) if base is not None else default_root()
+    return base if int(world) == 0 else base / "worlds" / str(int(world))
+
+
+def world_cameras(world: int = 0) -> tuple[int, ...]:
+    return RENDERED_CAMERAS if int(world) == 0 else EXTRA_WORLD_CAMERAS
 
 
 def sha256_file(path: Path) -> str:
@@ -121,13 +141,16 @@ def read_manifest(root: Path, name: str) -> dict | None:
         raise DataError(p, f"not valid JSON ({e})", expected="a viobench manifest") from e
 
 
-def is_prepared(root: Path, name: str) -> bool:
-    """Quick check: a complete manifest of the current format whose files all exist with their sizes."""
+def is_prepared(root: Path, name: str, world: int | None = None) -> bool:
+    """Quick check: a complete manifest of the current format (and of `world`, when given) whose files all
+    exist with their sizes."""
     try:
         m = read_manifest(root, name)
     except ValueError:
         return False
     if not m or m.get("format") != FORMAT_VERSION or m.get("renderer") != _renderer_version():
+        return False
+    if world is not None and m.get("world_seed") != world_seed(name, world):
         return False
     root = Path(root)
     return all((root / rel).exists() and (root / rel).stat().st_size == size for rel, size in m["sizes"].items())
@@ -171,36 +194,37 @@ def write_layout(name: str, root: Path) -> tuple[dict[str, bytes], str | None]:
 _WORKER: dict = {}
 
 
-def _worker_renderer(name: str):
-    """One renderer per process and sequence (the world is built once per process)."""
-    if _WORKER.get("name") != name:
+def _worker_renderer(name: str, world: int = 0):
+    """One renderer per process and (sequence, world): the world is built once per process."""
+    if _WORKER.get("key") != (name, world):
         from viobench.data.render import Renderer
         from viobench.data.world import build_world
 
         poses, P0, _ = _pose_and_calib(name)
         w, h = IMAGE_SIZE[name]
         _WORKER.clear()
-        _WORKER.update(name=name, poses=poses,
-                       renderer=Renderer(build_world(poses, WORLD_SEED + int(name)), P0[:, :3], w, h))
+        _WORKER.update(key=(name, world), poses=poses,
+                       renderer=Renderer(build_world(poses, world_seed(name, world)), P0[:, :3], w, h))
     return _WORKER
 
 
-def _render_chunk(root: str, name: str, k0: int, k1: int) -> tuple[int, int]:
-    """Render (or reuse) frames k0..k1-1 of both cameras into PNGs and the partial decoded caches."""
+def _render_chunk(root: str, name: str, k0: int, k1: int, world: int = 0) -> tuple[int, int]:
+    """Render (or reuse) frames k0..k1-1 of the world's cameras into PNGs and the partial decoded caches."""
     root_p = Path(root)
     seq_dir = root_p / "sequences" / name
-    maps = {c: np.load(seq_dir / f".image_{c}.npy.partial", mmap_mode="r+") for c in RENDERED_CAMERAS}
+    cameras = world_cameras(world)
+    maps = {c: np.load(seq_dir / f".image_{c}.npy.partial", mmap_mode="r+") for c in cameras}
     _, P0, P1 = _pose_and_calib(name)
     offset = {0: np.eye(4), 1: np.eye(4)}
     offset[1][0, 3] = -P1[0, 3] / P1[0, 0]  # the right camera sits at +baseline along camera-0's x
     rendered = reused = 0
     state = None
     for k in range(k0, k1):
-        for c in RENDERED_CAMERAS:
+        for c in cameras:
             png = seq_dir / f"image_{c}" / f"{k:06d}.png"
             img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE) if png.exists() else None
             if img is None or img.shape != maps[c].shape[1:]:
-                state = state or _worker_renderer(name)
+                state = state or _worker_renderer(name, world)
                 img = state["renderer"].render(state["poses"][k] @ offset[c])
                 ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
                 write_atomic(png, buf.tobytes())
@@ -214,22 +238,26 @@ def _render_chunk(root: str, name: str, k0: int, k1: int) -> tuple[int, int]:
 
 
 def prepare_sequence(name: str, root: Path | None = None, jobs: int = 0, progress: bool = True,
-                     force: bool = False) -> PrepareResult:
-    """Render one embedded sequence into `root` (default: the user cache); resumes after interruption."""
+                     force: bool = False, world: int = 0) -> PrepareResult:
+    """Render one embedded sequence into `root` (default: `world_root(world)`); resumes after interruption.
 
-    root = Path(root) if root is not None else default_root()
+    `world` 0 is the benchmark's world (both gray cameras); w >= 1 renders extra training worlds along the
+    same poses (camera 0 only), for `Recipe.worlds`."""
+
+    world_seed(name, world)  # validates world
+    root = Path(root) if root is not None else world_root(world)
     info = embedded.info(name)
     if not info.renderable:
         return PrepareResult(name, root, "skipped", message=f"sequence {name}: KITTI publishes no calibration "
                              "or IMU for it here, so it cannot be rendered (poses and times are shipped)")
-    if not force and is_prepared(root, name):
+    if not force and is_prepared(root, name, world):
         return PrepareResult(name, root, "already prepared", frames=info.frames)
     seq_dir = root / "sequences" / name
     seq_dir.mkdir(parents=True, exist_ok=True)
     with _exclusive(seq_dir / ".prepare.lock"):  # another process may be preparing the same sequence
-        if not force and is_prepared(root, name):
+        if not force and is_prepared(root, name, world):
             return PrepareResult(name, root, "already prepared", frames=info.frames)
-        return _prepare_locked(name, root, info, jobs, progress, force)
+        return _prepare_locked(name, root, info, jobs, progress, force, world)
 
 
 @contextlib.contextmanager
@@ -249,13 +277,14 @@ def _exclusive(lock_path: Path):
 
 
 def _prepare_locked(name: str, root: Path, info: embedded.EmbeddedInfo, jobs: int, progress: bool,
-                    force: bool) -> PrepareResult:
+                    force: bool, world: int = 0) -> PrepareResult:
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     seq_dir = root / "sequences" / name
     marker = seq_dir / ".prepare.json"
-    state = {"format": FORMAT_VERSION, "renderer": _renderer_version(), "world_seed": WORLD_SEED + int(name)}
+    cameras = world_cameras(world)
+    state = {"format": FORMAT_VERSION, "renderer": _renderer_version(), "world_seed": world_seed(name, world)}
     if force or not marker.exists() or json.loads(marker.read_text() or "{}") != state:
         for c in RENDERED_CAMERAS:  # PNGs of another renderer or world must not be reused
             for old in (seq_dir / f"image_{c}").glob("*.png"):
@@ -265,21 +294,22 @@ def _prepare_locked(name: str, root: Path, info: embedded.EmbeddedInfo, jobs: in
     files, imu_rel = write_layout(name, root)
     w, h = IMAGE_SIZE[name]
     n = info.frames
-    for c in RENDERED_CAMERAS:
+    for c in cameras:
         (seq_dir / f"image_{c}").mkdir(exist_ok=True)
         np.lib.format.open_memmap(seq_dir / f".image_{c}.npy.partial", mode="w+", dtype=np.uint8, shape=(n, h, w)).flush()
     chunks = [(k, min(k + CHUNK, n)) for k in range(0, n, CHUNK)]
     jobs = jobs or min(os.cpu_count() or 1, 8)
     rendered = reused = 0
-    bar = tqdm(total=n, desc=f"render {name}", unit="frame", disable=not progress)
+    bar = tqdm(total=n, desc=f"render {name}" + (f" (world {world})" if world else ""), unit="frame",
+               disable=not progress)
     if jobs == 1:
         for k0, k1 in chunks:
-            r, u = _render_chunk(str(root), name, k0, k1)
+            r, u = _render_chunk(str(root), name, k0, k1, world)
             rendered, reused = rendered + r, reused + u
             bar.update(k1 - k0)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(_render_chunk, str(root), name, k0, k1): (k0, k1) for k0, k1 in chunks}
+            futures = {pool.submit(_render_chunk, str(root), name, k0, k1, world): (k0, k1) for k0, k1 in chunks}
             for fut in as_completed(futures):
                 r, u = fut.result()
                 rendered, reused = rendered + r, reused + u
@@ -287,20 +317,21 @@ def _prepare_locked(name: str, root: Path, info: embedded.EmbeddedInfo, jobs: in
                 bar.update(k1 - k0)
     bar.close()
     image_sums = {}
-    for c in RENDERED_CAMERAS:
+    for c in cameras:
         part = seq_dir / f".image_{c}.npy.partial"
         image_sums[f"image_{c}"] = sha256_array(np.load(part, mmap_mode="r"))
         os.replace(part, seq_dir / f"image_{c}.npy")
-    rels = list(files) + ([imu_rel] if imu_rel else []) + [f"sequences/{name}/image_{c}.npy" for c in RENDERED_CAMERAS]
+    rels = list(files) + ([imu_rel] if imu_rel else []) + [f"sequences/{name}/image_{c}.npy" for c in cameras]
     sums = {rel: sha256_file(root / rel) for rel in rels if not rel.endswith(".npy")}
     checksum = hashlib.sha256(json.dumps([sums, image_sums], sort_keys=True).encode()).hexdigest()
     from viobench import __version__
 
     manifest = {
         "source": "embedded-rendered", "format": FORMAT_VERSION, "renderer": _renderer_version(),
-        "world_seed": WORLD_SEED + int(name), "sequence": name, "frames": n, "image_size": [w, h],
-        "cameras": list(RENDERED_CAMERAS), "files": sums, "images": image_sums,
+        "world_seed": world_seed(name, world), "sequence": name, "frames": n,
+        "image_size": [w, h], "cameras": list(cameras), "files": sums, "images": image_sums,
         "sizes": {rel: (root / rel).stat().st_size for rel in rels}, "checksum": checksum,
+        **({"world": int(world)} if world else {}),
         "viobench_version": __version__, "licence": "KITTI data, CC BY-NC-SA 3.0 (see viobench/data/assets/LICENSE-DATA)",
     }
     write_atomic(manifest_path(root, name), json.dumps(manifest, indent=1, sort_keys=True).encode())
