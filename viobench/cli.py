@@ -14,8 +14,6 @@ def _data_prepare(args: argparse.Namespace) -> int:
     from viobench.data import cache, embedded
 
     names = embedded.resolve_names(args.sequences, args.split)
-    if args.world < 0:
-        raise ValueError(f"--world must be >= 0, got {args.world}")
     root = cache.world_root(args.world, Path(args.root) if args.root else None)
     print(f"embedded dataset root: {root}" + (f" (extra training world {args.world})" if args.world else ""))
     for name in names:

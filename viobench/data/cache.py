@@ -47,21 +47,28 @@ def default_root() -> Path:
     return Path(base).expanduser() / "viobench" / "kitti"
 
 
-def world_seed(name: str, world: int = 0) -> int:
-    """The seed of a sequence's procedural world: world 0 is the benchmark's; w >= 1 are training-only extras."""
+def check_world(world: int) -> int:
+    """`world` as an int; a clear error for a negative one."""
     if int(world) < 0:
         raise ValueError(f"world must be >= 0, got {world}")
-    return WORLD_SEED + int(name) + WORLD_STRIDE * int(world)
+    return int(world)
+
+
+def world_seed(name: str, world: int = 0) -> int:
+    """The seed of a sequence's procedural world: world 0 is the benchmark's; w >= 1 are training-only extras."""
+    return WORLD_SEED + int(name) + WORLD_STRIDE * check_world(world)
 
 
 def world_root(world: int = 0, base: Path | None = None) -> Path:
     """Where world `world` is rendered: the cache root for 0, a KITTI-layout root `<root>/worlds/<w>` for the
     extras (inside the cache, so removing the cache removes them)."""
+    world = check_world(world)
     base = Path(base) if base is not None else default_root()
-    return base if int(world) == 0 else base / "worlds" / str(int(world))
+    return base if world == 0 else base / "worlds" / str(world)
 
 
 def world_cameras(world: int = 0) -> tuple[int, ...]:
+    """The cameras a world renders: both gray ones for world 0, camera 0 for the extras."""
     return RENDERED_CAMERAS if int(world) == 0 else EXTRA_WORLD_CAMERAS
 
 
@@ -244,7 +251,7 @@ def prepare_sequence(name: str, root: Path | None = None, jobs: int = 0, progres
     `world` 0 is the benchmark's world (both gray cameras); w >= 1 renders extra training worlds along the
     same poses (camera 0 only), for `Recipe.worlds`."""
 
-    world_seed(name, world)  # validates world
+    world = check_world(world)
     root = Path(root) if root is not None else world_root(world)
     info = embedded.info(name)
     if not info.renderable:
