@@ -342,8 +342,9 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         _log(f"resumed {model} from {ckpt} at step {step} (epoch {epoch + 1}, batch {batch_in_epoch})", log_path)
     else:
         _log(f"training {model} ({recipe.name} recipe) on {', '.join(recipe.sequences)} -> {out}; "
-             f"{len(index)} windows/epoch x {recipe.epochs} epochs, batch {recipe.batch_size}, "
-             f"{cfg.image_height}x{cfg.image_width}, device {dev}, corruption {recipe.train_corruption}", log_path)
+             f"{len(index)} windows/epoch x {recipe.epochs} epochs, {recipe.worlds} world(s), "
+             f"batch {recipe.batch_size}, {cfg.image_height}x{cfg.image_width}, device {dev}, "
+             f"corruption {recipe.train_corruption}", log_path)
 
     def save_ckpt() -> None:
         state = {"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),

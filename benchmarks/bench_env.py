@@ -7,10 +7,12 @@ Reads the embedded sequence from the decoded cache (prepared first if missing); 
 in-memory synthetic sequence of native size (1226x370) instead, to time the env without the data layer.
 Each figure is the best of --repeats passes over the first --frames frames (reset excluded).
 
-`imagecorruptions` (ImageNet-C's reference package) is not on this project's package index, so its column
-times its definitions as that package computes them, with the libraries it calls: float64 numpy noise on the
-3-channel image (gaussian_noise), scikit-image's HSV round trip (brightness, our `exposure` at ev 0 and an
-offset), PIL's JPEG round trip (jpeg). Run in the same process, so the ratio is fair on a noisy machine.
+The last column times `imagecorruptions` (ImageNet-C's reference package; `pip install --no-deps
+imagecorruptions`, as .ci/run does) on the same frame stacked to RGB, as its `corrupt` takes it: gaussian_noise,
+shot_noise (beside our low_light), brightness (beside our `exposure`, which at ev 0 and an offset is the same
+operation) and jpeg_compression, at its severity 3. Without the package, the column times its definitions
+written out with the libraries it calls (float64 numpy noise, scikit-image's HSV round trip, PIL's JPEG) and
+says so. Run in the same process, so the ratio is fair on a noisy machine.
 """
 
 from __future__ import annotations
@@ -42,8 +44,21 @@ def _sequence(args):
     return open_sequence(args.sequence, root=args.root)
 
 
-def _reference_ops():
-    """imagecorruptions' definitions of the operations we share with it: name -> f(gray uint8 image)."""
+def _reference_ops() -> tuple[str, dict]:
+    """imagecorruptions' operations that we share with it, name -> f(gray uint8 image), and their source."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
+    from imagenet_c import import_imagecorruptions
+
+    ic = import_imagecorruptions()
+    if ic is not None:
+        def package(name):
+            return lambda x: ic.corrupt(np.dstack([x] * 3), severity=3, corruption_name=name)
+
+        from importlib.metadata import version
+
+        return f"imagecorruptions {version('imagecorruptions')}", {
+            "gaussian_noise": package("gaussian_noise"), "low_light": package("shot_noise"),
+            "exposure": package("brightness"), "jpeg": package("jpeg_compression")}
     import io
 
     def gaussian_noise(x, c=0.18):  # its severity 3
@@ -64,7 +79,8 @@ def _reference_ops():
         Image.fromarray(np.dstack([x] * 3)).save(buf, "JPEG", quality=q)
         return np.asarray(Image.open(buf))
 
-    return {"gaussian_noise": gaussian_noise, "exposure": brightness, "jpeg": jpeg}
+    return "its formulas (imagecorruptions is not installed)", {
+        "gaussian_noise": gaussian_noise, "exposure": brightness, "jpeg": jpeg}
 
 
 def time_reference(op, image: np.ndarray, repeats: int = 20) -> float:
@@ -136,9 +152,9 @@ def main() -> None:
         names = ["none", *[n for ns in corruptions_by_family().values() for n in ns], "all", *list_scenarios()]
         names.insert(names.index("fog") + 1, "fog:depth=stereo")
         names.insert(names.index("fog") + 2, "fog:depth=ground")
-    refs = _reference_ops()
+    ref_source, refs = _reference_ops()
     frame = np.ascontiguousarray(seq.image(0, 0))
-    print(f"level {args.severity} (scenarios: their own levels)")
+    print(f"level {args.severity} (scenarios: their own levels); imagecorruptions_ms: {ref_source}, its severity 3")
     print(f"{'corruption':<24} {'steps/s':>8} {'ms/step':>8} {'reset_ms':>9} {'imagecorruptions_ms':>20}")
     for c in names:
         sps, reset_s = bench(seq, c, args.frames, args.repeats, args.stereo, args.severity)

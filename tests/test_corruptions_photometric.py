@@ -2,8 +2,8 @@
 
 Oracles on real KITTI frames (tests/data/kitti_mini, sequence 06): the noise std and the Poissonian-Gaussian
 variance law per gray level, the recovered flicker gain, agreement with ImageNet-C's definitions (written out
-here with the libraries `imagecorruptions` uses: numpy, scikit-image, PIL), and with the package itself when
-it is installed.
+here with the libraries `imagecorruptions` uses: numpy, scikit-image, PIL), and with the package itself
+(`tests/imagenet_c.py`; skipped where it is not installed).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import viobench.corruptions as vc
 from viobench.corruptions import photometric as ph
 from viobench.data.odometry import load_sequence
 from viobench.env import make_kitti_env
+from imagenet_c import import_imagecorruptions
 from synthetic import make_sequence, play as _frames
 
 MINI = Path(__file__).parent / "data" / "kitti_mini"
@@ -169,8 +170,16 @@ def test_gaussian_noise_agrees_with_imagenet_c_definition(frames, method):
         assert np.all(np.abs(v1 - v2) <= 5 * se_var + 1e-9)
 
 
+def _imagecorruptions():
+    """The `imagecorruptions` package, or a skip when it is not installed."""
+    ic = import_imagecorruptions()
+    if ic is None:
+        pytest.skip("imagecorruptions is not installed (.ci/run: pip install --no-deps imagecorruptions)")
+    return ic
+
+
 def test_gaussian_noise_against_imagecorruptions(frames):
-    ic = pytest.importorskip("imagecorruptions")
+    ic = _imagecorruptions()
     f = frames[2]
     np.random.seed(0)
     theirs = ic.corrupt(f, severity=3, corruption_name="gaussian_noise")[..., 0]  # np.uint8: truncated
@@ -240,7 +249,7 @@ def test_low_light_agrees_with_imagenet_c_shot_noise(frames):
 
 
 def test_low_light_against_imagecorruptions_shot_noise(frames):
-    ic = pytest.importorskip("imagecorruptions")
+    ic = _imagecorruptions()
     f = frames[1]
     np.random.seed(0)
     theirs = ic.corrupt(f, severity=1, corruption_name="shot_noise")[..., 0].astype(float)  # c = 60, truncated
@@ -287,7 +296,7 @@ def test_exposure_offset_equals_imagenet_c_brightness(frames):
 
 
 def test_exposure_against_imagecorruptions_brightness(frames):
-    ic = pytest.importorskip("imagecorruptions")
+    ic = _imagecorruptions()
     for sev, c in enumerate(INC_BRIGHTNESS, start=1):
         theirs = ic.corrupt(frames[0], severity=sev, corruption_name="brightness")
         ours, _ = _apply("exposure", frames[0], ev=0.0, offset=c)
@@ -357,7 +366,7 @@ def test_jpeg_equals_pil_round_trip(frames):
 
 
 def test_jpeg_against_imagecorruptions(frames):
-    ic = pytest.importorskip("imagecorruptions")
+    ic = _imagecorruptions()
     for sev in (1, 3, 5):
         theirs = ic.corrupt(frames[0], severity=sev, corruption_name="jpeg_compression")
         ours, _ = _apply("jpeg", frames[0], severity=sev)

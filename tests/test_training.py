@@ -91,7 +91,9 @@ def test_tiny_training_lowers_loss(tmp_path):
     assert np.isfinite(val["ate_trans_m"]) and np.isfinite(val["rpe_trans_m"])
     _, meta = T.load_weights(s["weights"], "proposed")
     assert meta["recipe"]["name"] == "tiny" and meta["config"]["image_height"] == 32
-    assert (tmp_path / "run" / "metrics.json").is_file() and (tmp_path / "run" / "train_log.txt").is_file()
+    assert (tmp_path / "run" / "metrics.json").is_file()
+    # the log's first line states what the run trains on, the world count included
+    assert "epochs, 1 world(s), batch" in (tmp_path / "run" / "train_log.txt").read_text().splitlines()[0]
 
 
 def _saved(tmp_path, model="proposed-vision-only"):
