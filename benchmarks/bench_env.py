@@ -2,10 +2,11 @@
 scenario, on one core; beside them, the time of `imagecorruptions`' own definition of the same operation.
 
 Usage: python benchmarks/bench_env.py [--sequence 04] [--root R] [--frames 200] [--repeats 3] [--synthetic]
-       [--severity 3] [--corruptions a,b:key=value] [--paper-only]
+       [--severity 3] [--corruptions a,b:key=value] [--paper-only] [--default-malloc]
 Reads the embedded sequence from the decoded cache (prepared first if missing); --synthetic replays an
 in-memory synthetic sequence of native size (1226x370) instead, to time the env without the data layer.
-Each figure is the best of --repeats passes over the first --frames frames (reset excluded).
+Each figure is the best of --repeats passes over the first --frames frames (reset excluded). The allocator is
+set as in `viobench run` (`viobench.malloc.keep_freed_memory`); --default-malloc leaves glibc's defaults.
 
 The last column times `imagecorruptions` (ImageNet-C's reference package; `pip install --no-deps
 imagecorruptions`, as .ci/run does) on the same frame stacked to RGB, as its `corrupt` takes it: gaussian_noise,
@@ -135,9 +136,15 @@ def main() -> None:
     ap.add_argument("--severity", type=int, default=3, help="the level of each corruption (default 3)")
     ap.add_argument("--corruptions", default=None, help="comma-separated (default: every corruption, all, scenarios)")
     ap.add_argument("--paper-only", action="store_true", help="only none, the paper's six and all")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="leave glibc's allocator at its defaults (viobench's processes keep freed buffers)")
     args = ap.parse_args()
+    if not args.default_malloc:
+        from viobench.malloc import keep_freed_memory
+
+        keep_freed_memory()  # as `viobench run` and its workers do
     seq = _sequence(args)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; allocator: {'glibc defaults' if args.default_malloc else 'freed buffers kept'}")
     src = "synthetic in-memory" if args.synthetic else f"{seq.source.kind} ({seq.source.root})"
     print(f"sequence {seq.name}: {len(seq)} frames, {seq.image_size[0]}x{seq.image_size[1]}, {src}, "
           f"{'stereo' if args.stereo else 'left only'}, first {min(len(seq), args.frames)} frames")

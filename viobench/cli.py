@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from viobench import __version__
+from viobench.malloc import keep_freed_memory
 
 
 def _data_prepare(args: argparse.Namespace) -> int:
@@ -155,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # viobench's own process: image-sized buffers are reused, not re-faulted (viobench.malloc)
     try:
         return int(args.func(args) or 0)
     except (ValueError, KeyError, OSError) as e:

@@ -30,8 +30,11 @@ from viobench.worker import Limits
 
 
 def worker_init() -> None:
-    """One thread per worker process for OpenCV and BLAS: the pool already uses the cores."""
+    """One thread per worker process for OpenCV and BLAS (the pool already uses the cores); freed buffers kept."""
+    from viobench.malloc import keep_freed_memory
+
     one_thread_per_process()
+    keep_freed_memory()
 
 
 def one_thread_per_process() -> None:

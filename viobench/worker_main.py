@@ -91,6 +91,9 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     fd, parent = int(argv[0]), int(argv[1])
     _die_with_parent(parent)
+    from viobench.malloc import keep_freed_memory
+
+    keep_freed_memory()  # the model's image buffers are reused, not re-faulted each frame
     serve(Connection(fd))
     sys.stdout.flush()
     os._exit(0)  # no interpreter teardown: a model's threads or atexit hooks must not keep the worker alive
