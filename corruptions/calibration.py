@@ -26,10 +26,15 @@ INTRINSIC_ERROR_LEVELS = {s: {"focal_pct": v} for s, v in zip((1, 2, 3, 4, 5), (
 BASELINE_ERROR_LEVELS = {s: {"baseline_pct": v} for s, v in zip((1, 2, 3, 4, 5), (0.5, 1.0, 2.0, 5.0, 10.0))}
 
 
+# _BLAS_FREE: what the model is told is computed without BLAS. `@` and np.linalg.norm go to OpenBLAS, whose
+# kernel (chosen per CPU type, or by OPENBLAS_CORETYPE) can change the last bit, so the same seed would
+# give other bytes in a process with another environment (tests/test_corruptions.py strips it).
+
+
 def _unit(rng: np.random.Generator) -> np.ndarray:
     """A direction uniform on the sphere."""
     v = rng.standard_normal(3)
-    return v / np.linalg.norm(v)
+    return v / np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])  # not np.linalg.norm: see _BLAS_FREE
 
 
 def _sign(rng: np.random.Generator) -> int:
@@ -99,7 +104,7 @@ class ExtrinsicError(CalibrationCorruption):
     def perturb(self, T: np.ndarray) -> np.ndarray:
         """T_cam0_imu as told: the rotation error applied on the camera-0 side, the offset added."""
         out = np.array(T, dtype=np.float64, copy=True)
-        out[:3, :3] = self.R_err @ out[:3, :3]
+        out[:3, :3] = np.einsum("ij,jk->ik", self.R_err, out[:3, :3])  # not `@`: see _BLAS_FREE
         out[:3, 3] = out[:3, 3] + self.d
         return out
 
