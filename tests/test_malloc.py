@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import platform
 import subprocess
 import sys
 
@@ -32,7 +33,7 @@ def _faults(mode: str) -> int:
     return int(out.stdout.strip())
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 def test_kept_memory_stops_the_page_faults_of_repeated_frames():
     # the kernel's minor-fault count is the oracle: each fresh 1.8 MB block is ~440 zero-filled pages
     default, kept = _faults("default"), _faults("keep")
