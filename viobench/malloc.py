@@ -3,8 +3,8 @@
 An env step allocates and frees several image-sized arrays (noise, lookup indices, blurred copies). By
 default glibc serves blocks of 128 KiB and more with mmap and gives the top of the heap back to the OS once
 it passes its trim threshold, so each frame pays for fresh, zero-filled pages: measured with
-`benchmarks/bench_env.py` at native 1226x370, one core, `gaussian_noise` ran at 131-138 steps/s that way
-and at 527-597 with freed memory kept (docs/PERFORMANCE.md). `keep_freed_memory` raises both thresholds;
+`benchmarks/bench_env.py` at native 1226x370, one core, `gaussian_noise` ran at 131-160 steps/s that way
+and at 527-623 with freed memory kept (docs/PERFORMANCE.md). `keep_freed_memory` raises both thresholds;
 the CLI, the grid's pool workers and the model's worker process call it. Nothing changes what is computed.
 """
 
