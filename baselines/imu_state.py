@@ -6,7 +6,10 @@ State (all in the IMU frame of the current frame after `predict`):
 
 dp / dr: translation and rotation vector of T_i_prev_i_cur, the motion over the last frame interval (a
 stochastic clone: `predict` overwrites them, so their prior covariance comes from the sigma points of v,
-g and the biases); v: velocity; g: gravity (renormalised to 9.81 m/s^2); b_g, b_a: gyro / accel biases.
+g and the biases), or with `predict(..., compose=True)` the motion since an earlier frame, the anchor
+(`predict` composes the interval onto them: T_i_anchor_i_cur, for a measurement that spans frames that
+had none, as `ukf-vio`'s after omitted frames); v: velocity; g: gravity (renormalised to 9.81 m/s^2);
+b_g, b_a: gyro / accel biases.
 
 predict (process model f): integrate the observation's IMU window (`viobench.baselines.inertial`, masked
 samples skipped) from v, g with the biases removed; with no valid sample in the window the last valid
@@ -43,7 +46,7 @@ from viobench.baselines.inertial import (
     window_samples,
 )
 
-from viobench.geometry import make_pose
+from viobench.geometry import invert, make_pose, pose_to_vec, vec_to_pose
 from viobench.ukf import SigmaPoints, UnscentedKalmanFilter
 from viobench.ukf_ops import RotationStateOps
 
@@ -103,11 +106,16 @@ class ImuStateFilter:
         self.still = False  # whether the last predicted window was stationary
 
     # -------------------------------------------------------------- models
-    def _fx(self, x, u):
+    def _fx(self, x, u, compose: bool = False):
         R, p, v1, g1 = integrate(u, x[V], x[G], x[BG], x[BA])
         out = x.copy()
-        out[DP] = p
-        out[DR] = so3_log(R)
+        if compose:  # T_anchor_cur = T_anchor_prev T_prev_cur
+            R0 = so3_exp(x[DR])
+            out[DP] = x[DP] + R0 @ p
+            out[DR] = so3_log(R0 @ R)
+        else:
+            out[DP] = p
+            out[DR] = so3_log(R)
         out[V] = v1
         out[G] = GRAVITY * g1 / max(np.linalg.norm(g1), 1e-6)
         return out
@@ -137,8 +145,11 @@ class ImuStateFilter:
                                          np.eye(6) * 1e-2, residual_z=self.zops.residual, mean_z=self.zops.mean)
 
     # -------------------------------------------------------------- steps
-    def predict(self, obs: dict, t0: float, t1: float) -> None:
-        """Propagate the state over [t0, t1] with the observation's IMU window."""
+    def predict(self, obs: dict, t0: float, t1: float, compose: bool = False) -> None:
+        """Propagate the state over [t0, t1] with the observation's IMU window.
+
+        `compose`: keep the anchor, so that dp / dr become the motion from the anchor to t1 (the clone is
+        otherwise re-anchored at t0)."""
         dt = max(t1 - t0, 1e-6)
         ts, acc, gyro = window_samples(obs)
         self.still = stationary(acc, gyro, self.stationarity)
@@ -156,12 +167,19 @@ class ImuStateFilter:
                 segs = [(dt, -self.ukf.x[G], np.zeros(3))]
             else:
                 segs = [(dt, self.last_sample[0], self.last_sample[1])]
-        self.ukf.predict(segs, Q=self._Q(dt, scale))
+        self.ukf.predict(segs, Q=self._Q(dt, scale), compose=bool(compose))
 
-    def output(self) -> tuple[np.ndarray, np.ndarray]:
-        """The camera-0 relative pose of the current state and its unscented covariance."""
+    def output(self, since: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The camera-0 relative pose of the current state and its unscented covariance.
+
+        `since`: a fixed camera-0 pose T_anchor_prev (what was already output since the anchor); the
+        output is then inv(since) T_anchor_cur, the motion over the last frame interval."""
         sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what=f"{self.name} output")
-        Z = np.array([self._hx(s) for s in sig])
+        if since is None:
+            Z = np.array([self._hx(s) for s in sig])
+        else:
+            T0 = invert(np.asarray(since, dtype=float))
+            Z = pose_to_vec(T0 @ vec_to_pose(np.array([self._hx(s) for s in sig])))
         m = self.zops.mean(Z, self.points.Wm)
         d = np.array([self.zops.residual(z, m) for z in Z])
         C = (d.T * self.points.Wc) @ d

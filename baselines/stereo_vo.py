@@ -87,7 +87,7 @@ class _Keyframe:
 
 @dataclass
 class TrackResult:
-    """One measurement: T_prev_cur (4x4) and its 6x6 covariance (t, rotvec), or a failure reason."""
+    """One measurement: T_prev_cur (4x4), the tracked T_kf_cur and its 6x6 covariance (t, rotvec), or a failure."""
 
     ok: bool
     T_prev_cur: np.ndarray | None = None
@@ -96,6 +96,7 @@ class TrackResult:
     n_inliers: int = 0
     reason: str = ""
     new_keyframe: bool = False
+    T_kf_cur: np.ndarray | None = None  # the motion since the keyframe, which `covariance` is of
 
 
 class StereoTracker:
@@ -299,7 +300,7 @@ class StereoTracker:
                     res = TrackResult(False, n_tracked=res.n_tracked, n_inliers=res.n_inliers,
                                       reason=f"implausible motion {np.linalg.norm(T_prev_cur[:3, 3]):.1f} m")
                 else:
-                    res.T_prev_cur = T_prev_cur
+                    res.T_kf_cur, res.T_prev_cur = res.T_prev_cur, T_prev_cur
         # the current frame becomes the next keyframe when it has enough stereo points
         if new_scale != scale:
             left = self._prep(left_raw, new_scale)

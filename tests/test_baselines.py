@@ -143,6 +143,21 @@ def test_omitted_frames_reacquire(prepared_04):
     assert evaluate_trajectory(gt, est_u).ate_trans_m.value < 1.5
 
 
+def test_ukf_vio_holds_at_a_quarter_of_the_frame_rate(prepared_04):
+    """2.5 Hz: each update spans 4 intervals, measured against the clone composed over them (it diverged
+    when the match was taken as one interval's motion)."""
+    params = {"frame_rate_drop": {"keep_every": 4}}
+    est, rel, cov, gt, model = _run("ukf-vio", corruption="frame_rate_drop", params=params)
+    d = model.diagnostics()
+    assert d["spanning_updates"] >= 15 and d["spanning_updates"] == d["updates"], d
+    # from the first keyframe's update on (before it, the start's motion is not seen: 2.6 m lost at once)
+    k = 8
+    assert evaluate_trajectory(gt[k:], est[k:]).ate_trans_m.value < 0.2
+    assert np.mean(_rel_trans_err(rel, gt)[k:]) < 0.05  # ~1.3 m per frame at 04's speed
+    with pytest.raises(ValueError, match="max_gap"):
+        create_model("ukf-vio", max_gap=0)
+
+
 @pytest.mark.slow
 def test_total_imu_dropout(prepared_04):
     params = {"imu_dropout": {"rate": 1.0}}

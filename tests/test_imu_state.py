@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viobench.baselines.imu_state import DP, DR, N, V, ImuStateFilter, Stationarity, stationary
+from viobench.baselines.imu_state import DP, DR, G, N, V, ImuStateFilter, Stationarity, stationary
 from viobench.baselines.inertial import CameraImuFrames
 from viobench.data import cache, embedded
 from viobench.ukf import SigmaPoints
@@ -99,3 +99,57 @@ def test_zero_motion_update_leaves_a_moving_window_alone():
     x = f.ukf.x.copy()
     assert not f.zero_motion_update()
     np.testing.assert_array_equal(f.ukf.x, x)
+
+
+# ------------------------------------------------------------------ a clone that spans several intervals
+
+W, SPEED = 0.5, 10.0  # yaw rate (rad/s) and forward speed (m/s): a circle of radius 20 m
+
+
+def _circle_window(t0: float, t1: float) -> dict:
+    """An IMU on a car driving the circle: gyro yaw W, accelerometer the centripetal W v plus gravity's 9.81."""
+    imu = np.zeros((11, 6))
+    imu[:, 1], imu[:, 2], imu[:, 5] = W * SPEED, 9.81, W
+    return {"imu_t": np.linspace(t0, t1, 11), "imu": imu, "imu_mask": np.ones(11)}
+
+
+def _circle_pose(T: float) -> np.ndarray:
+    """The true motion over T s of the circle, as a 4x4 pose (scipy's Rotation for SO(3))."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec([0.0, 0.0, W * T]).as_matrix()
+    out[:3, 3] = SPEED / W * np.array([np.sin(W * T), 1 - np.cos(W * T), 0.0])
+    return out
+
+
+def _circle_filter() -> ImuStateFilter:
+    f = ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N, 1e-3, 2.0, 1.0))
+    f.predict(_circle_window(0.9, 1.0), 0.9, 1.0)
+    f.ukf.x[V], f.ukf.x[G] = [SPEED, 0.0, 0.0], [0.0, 0.0, -9.81]  # the true velocity and gravity, told
+    for b in (V, G):  # with certainty
+        f.ukf.P[b, :] = 0.0
+        f.ukf.P[:, b] = 0.0
+        f.ukf.P[b, b] = np.eye(3) * 1e-8
+    return f
+
+
+def test_a_composed_clone_is_the_motion_since_the_anchor_and_output_since_gives_the_last_interval():
+    from viobench.geometry import pose_to_vec, vec_to_pose
+
+    f = _circle_filter()
+    t = [1.0, 1.1, 1.2, 1.3]
+    f.predict(_circle_window(t[0], t[1]), t[0], t[1])  # re-anchored at 1.0
+    first = vec_to_pose(f.output()[0])
+    for a, b in zip(t[1:], t[2:]):
+        f.predict(_circle_window(a, b), a, b, compose=True)
+    span = vec_to_pose(f.output()[0])
+    np.testing.assert_allclose(span[:3, 3], _circle_pose(0.3)[:3, 3], atol=2e-3)
+    np.testing.assert_allclose(pose_to_vec(span)[3:], [0.0, 0.0, W * 0.3], atol=1e-6)
+    # what was output since the anchor (the first interval, then the second as predicted) is taken off
+    since = first @ _circle_pose(0.1)
+    last, Pz = f.output(since)
+    np.testing.assert_allclose(last, pose_to_vec(_circle_pose(0.1)), atol=2e-3)
+    assert np.all(np.linalg.eigvalsh(Pz) > 0)
+    f.predict(_circle_window(1.3, 1.4), 1.3, 1.4)  # not composed: the clone is this interval alone
+    np.testing.assert_allclose(f.output()[0], pose_to_vec(_circle_pose(0.1)), atol=1e-3)

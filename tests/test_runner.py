@@ -17,6 +17,7 @@ import pytest
 
 from viobench import registry
 from viobench.registry import Estimate, SequenceInfo, register_model, unregister_model
+from viobench.provenance import blas_core
 from viobench.results import read_record
 from viobench.grid import LocalExecutor, run_grid
 from viobench.runner import Cell, dataset_checksum, expand_corruptions, make_cells, parse_frames, run_cell
@@ -193,6 +194,7 @@ def test_run_cell_scores_without_showing_ground_truth(tmp_path):
     assert rec.timing["frames"] == 12 and rec.timing["ms_per_frame"] >= 0 and rec.timing["env_ms_per_frame"] > 0
     assert rec.timing["peak_mem_mb"] > 0 and rec.timing["peak_mem_method"] in ("VmHWM", "ru_maxrss")
     assert rec.versions["git_commit"] and rec.versions["numpy"] == np.__version__
+    assert rec.versions["blas_core"] == blas_core()
     P = read_kitti(tmp_path / rec.files["kitti"], expected_rows=12)
     assert np.allclose(P[0], np.eye(4)) and P[-1][2, 3] > 10
     t, Q = read_tum(tmp_path / rec.files["tum"])

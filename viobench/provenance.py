@@ -1,7 +1,8 @@
-"""Which code produced a record: the viobench version, its git commit, Python and numpy."""
+"""Which code produced a record: the viobench version, its git commit, Python, numpy and numpy's BLAS kernel."""
 
 from __future__ import annotations
 
+import functools
 import platform
 import re
 import subprocess
@@ -39,8 +40,31 @@ def set_git_commit(commit: str | None) -> None:
         _GIT = commit
 
 
+@functools.lru_cache(maxsize=1)
+def blas_core() -> str:
+    """The kernel family numpy's OpenBLAS runs on this CPU (e.g. Haswell, SkylakeX), or 'unknown'.
+
+    It sets the last bits of LAPACK's results, which a filter and RANSAC carry into a metric's 4th digit:
+    a record is reproduced byte for byte under the same kernel (`OPENBLAS_CORETYPE` picks one)."""
+    import ctypes
+
+    libs = Path(np.__file__).resolve().parent.parent / "numpy.libs"
+    for lib in sorted(libs.glob("libscipy_openblas*.so*")) if libs.is_dir() else []:
+        try:
+            handle = ctypes.CDLL(str(lib))
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename"):
+            fn = getattr(handle, name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                core = fn()
+                return core.decode("ascii", "replace").strip() if core else "unknown"
+    return "unknown"
+
+
 def versions() -> dict[str, str]:
     from viobench import __version__
 
     return {"viobench": __version__, "git_commit": git_commit(), "python": platform.python_version(),
-            "numpy": np.__version__}
+            "numpy": np.__version__, "blas_core": blas_core()}

@@ -24,7 +24,8 @@ Schema (version 1; every key but `diagnostics` is always present, `null` where t
                       peak_mem_mb, peak_mem_method}
     status           {state: "ok" | "failed", reason, frame, error_type}; after retried native crashes
                      (`--retry-crashes`) also attempts and earlier_failures
-    versions         {viobench, git_commit ("unknown" outside a git checkout), python, numpy}
+    versions         {viobench, git_commit ("unknown" outside a git checkout), python, numpy, blas_core (numpy's
+                     OpenBLAS kernel, since 2026-12-24: the last bits of LAPACK's results depend on it)}
     files            {kitti, tum, plot}: paths relative to the output folder, null when not written
     created          UTC time, ISO 8601
     diagnostics      only for models that report them (`model.diagnostics()`): what the model says of the
