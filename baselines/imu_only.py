@@ -10,8 +10,10 @@ Initialisation (nothing from ground truth):
   yaw arbitrary (only relative motion is output);
 - velocity: `init_velocity="visual"` (default) takes it from the first frame pair that stereo VO (the
   `stereo-vo` front end, used for that one pair only) can estimate, so frames before that are integrated
-  from rest and the interval of that pair is integrated again from the visual velocity; `"zero"` assumes a
-  stationary start (KITTI 04/07/10 start moving, so this drifts fast). The visual option needs stereo.
+  from rest and the interval of that pair is integrated again from the visual velocity (after omitted
+  frames, the motion since the keyframe over the time since it, rotated into the pair's first IMU frame by
+  the gyro; until 2026-12-24 it was divided by one interval, k x too fast after k - 1 omitted frames);
+  `"zero"` assumes a stationary start (KITTI 04/07/10 start moving, so this drifts fast). The visual option needs stereo.
 
 The covariance grows with the time since initialisation (random walk of the velocity from accelerometer
 noise and bias); it is a rough, documented model, not a calibrated one.
@@ -60,6 +62,8 @@ class ImuOnly:
         self.v_known = self.init_velocity == "zero"
         self.t_prev: float | None = None
         self.t_init: float | None = None
+        self.t_kf: float | None = None  # until the velocity is known: the time of the tracker's keyframe
+        self.R_kf = np.eye(3)  # and the rotation from the current IMU frame to the keyframe's
         self.last_sample: tuple[np.ndarray, np.ndarray] | None = None
         self.n_no_imu = 0
 
@@ -81,8 +85,9 @@ class ImuOnly:
         if self.t_prev is None:  # the episode's first frame: nothing to integrate yet
             self.t_prev = t
             if self.tracker is not None:
-                self.tracker.measure(obs, np.eye(4))
+                res = self.tracker.measure(obs, np.eye(4))
                 self.tracker.commit(np.eye(4))
+                self.t_kf = t if res.new_keyframe else None
             return Estimate(np.zeros(6), np.eye(6) * 1e-6)
         t0, self.t_prev = self.t_prev, t
         dt = max(t - t0, 1e-6)
@@ -92,15 +97,25 @@ class ImuOnly:
         if not self.v_known and self.tracker is not None:
             # the velocity at t0 from this pair's visual motion (expressed in i0), if VO can estimate it
             res = self.tracker.measure(obs, np.eye(4))
-            if res.ok:
+            new_kf = False
+            if res.ok and (self.t_kf is None or self.t_kf == t0):  # the keyframe is the previous frame
                 T_i = self.frames.cam_to_imu(res.T_prev_cur)
                 self.v = T_i[:3, 3] / dt
+            elif res.ok:  # frames omitted since the keyframe: its motion over the time since it, moved to i0
+                T_i = self.frames.cam_to_imu(res.T_kf_cur)
+                self.v = self.R_kf.T @ (T_i[:3, 3] / max(t - self.t_kf, 1e-6))
+            else:
+                self.tracker.commit(np.eye(4))
+                new_kf = res.new_keyframe
+                if new_kf:
+                    self.t_kf = t
+            if res.ok:
                 self.v_known = True
                 self.tracker = None  # vision is used for this one pair only
                 self.t_init = t0
-            else:
-                self.tracker.commit(np.eye(4))
         R, p, v1, g1 = integrate(segs, self.v, self.g) if segs else (np.eye(3), self.v * dt, self.v, self.g)
+        if not self.v_known:  # the attitude of this frame's IMU in the keyframe's (R_kf i_cur -> i_kf)
+            self.R_kf = np.eye(3) if new_kf else self.R_kf @ R
         self.v, self.g = v1, GRAVITY * g1 / np.linalg.norm(g1)
         vec = self.frames.imu_vec_to_cam_vec(R, p)
         # covariance: velocity random walk + bias since initialisation, per-step integration error

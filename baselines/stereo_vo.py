@@ -21,7 +21,9 @@ Pipeline per valid frame (all on camera 0 = left, rectified so disparity = x_lef
 Omitted frames (image_valid = 0) and failed frames (too few tracks / inliers, implausible motion) output the
 constant-velocity extrapolation of the last good motion with an inflated covariance and keep the keyframe,
 so the next valid frame re-acquires against it. `max_lost` consecutive valid frames without a good
-estimate raise `RuntimeError("lost track at frame k: ...")`.
+estimate raise `RuntimeError("lost track at frame k: ...")`. The constant velocity is the tracked motion
+over the time it spans: the last interval's, or after omitted frames T_kf_cur over the time since the
+keyframe (as one interval's, it held the whole correction of the extrapolation and ran away).
 """
 
 from __future__ import annotations
@@ -349,6 +351,8 @@ class StereoVO:
         self.vel = np.zeros(6)  # last good motion per second (t, rotvec)
         self.vel_cov = np.diag([1.0] * 3 + [0.01] * 3)  # per-frame covariance of that motion
         self.t_prev: float | None = None
+        self.t_kf: float | None = None  # the time of the tracker's keyframe
+        self.t_prev_frame: float | None = None
         self.lost = 0
         self.n_failed = 0
         self.reasons: list[tuple[int, str]] = []
@@ -365,7 +369,10 @@ class StereoVO:
             out = res.T_prev_cur
             vec = pose_to_vec(out)
             cov = res.covariance
-            self.vel = vec / dt
+            if self.t_kf is None or self.t_kf == self.t_prev_frame:  # the keyframe is the last frame
+                self.vel = vec / dt
+            else:  # the motion since an older keyframe, over the time since it (frames omitted between)
+                self.vel = pose_to_vec(res.T_kf_cur) / max(t - self.t_kf, 1e-3)
             self.vel_cov = cov
             self.lost = 0
         else:
@@ -381,4 +388,7 @@ class StereoVO:
                 raise RuntimeError(f"lost track at frame {int(obs['index'])}: {self.lost} consecutive valid frames "
                                    f"without a visual estimate (last: {res.reason})")
         self.tracker.commit(out)
+        if res.new_keyframe:
+            self.t_kf = t
+        self.t_prev_frame = t
         return Estimate(np.asarray(vec, dtype=np.float64), np.asarray(cov, dtype=np.float64))

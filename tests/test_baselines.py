@@ -158,6 +158,24 @@ def test_ukf_vio_holds_at_a_quarter_of_the_frame_rate(prepared_04):
         create_model("ukf-vio", max_gap=0)
 
 
+def test_stereo_vo_tracks_at_a_quarter_of_the_frame_rate(prepared_04):
+    """2.5 Hz: the constant velocity comes from the motion since the keyframe over the time since it (taken as
+    one interval's, it was 4x too fast, every later match looked implausible and the model lost track)."""
+    params = {"frame_rate_drop": {"keep_every": 4}}
+    est, rel, cov, gt, model = _run("stereo-vo", corruption="frame_rate_drop", params=params)
+    assert [r for _, r in model.reasons if r != "no keyframe yet"] == []  # only the blanked frames failed
+    k = 8  # from the first match on
+    assert evaluate_trajectory(gt[k:], est[k:]).ate_trans_m.value < 0.5
+    assert np.median(_rel_trans_err(rel, gt)[k:]) < 0.05
+
+
+def test_imu_only_takes_its_velocity_over_the_time_the_first_match_spans(prepared_04):
+    """2.5 Hz: the first visual match spans 4 intervals; divided by one, the velocity was 4x too fast."""
+    params = {"frame_rate_drop": {"keep_every": 4}}
+    est, rel, cov, gt, model = _run("imu-only", corruption="frame_rate_drop", params=params)
+    assert np.mean(_rel_trans_err(rel, gt)[8:]) < 0.3  # ~1.3 m per frame at 04's speed (4x: ~3.9 m off)
+
+
 @pytest.mark.slow
 def test_total_imu_dropout(prepared_04):
     params = {"imu_dropout": {"rate": 1.0}}
