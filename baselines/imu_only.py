@@ -13,7 +13,8 @@ Initialisation (nothing from ground truth):
   from rest and the interval of that pair is integrated again from the visual velocity (after omitted
   frames, the motion since the keyframe over the time since it, rotated into the pair's first IMU frame by
   the gyro; until 2026-12-24 it was divided by one interval, k x too fast after k - 1 omitted frames);
-  `"zero"` assumes a stationary start (KITTI 04/07/10 start moving, so this drifts fast). The visual option needs stereo.
+  `"zero"` assumes a stationary start (KITTI 04/07/10 start moving, so this drifts fast). The visual option
+  needs stereo.
 
 The covariance grows with the time since initialisation (random walk of the velocity from accelerometer
 noise and bias); it is a rough, documented model, not a calibrated one.
