@@ -352,7 +352,6 @@ class StereoVO:
         self.vel_cov = np.diag([1.0] * 3 + [0.01] * 3)  # per-frame covariance of that motion
         self.t_prev: float | None = None
         self.t_kf: float | None = None  # the time of the tracker's keyframe
-        self.t_prev_frame: float | None = None
         self.lost = 0
         self.n_failed = 0
         self.reasons: list[tuple[int, str]] = []
@@ -360,7 +359,7 @@ class StereoVO:
     def step(self, obs: dict) -> Estimate:
         t = float(obs["t"])
         dt = 0.1 if self.t_prev is None else max(t - self.t_prev, 1e-3)
-        first = self.t_prev is None
+        first, t_last = self.t_prev is None, self.t_prev
         self.t_prev = t
         pred_vec = self.vel * dt
         pred = vec_to_pose(pred_vec)
@@ -369,7 +368,7 @@ class StereoVO:
             out = res.T_prev_cur
             vec = pose_to_vec(out)
             cov = res.covariance
-            if self.t_kf is None or self.t_kf == self.t_prev_frame:  # the keyframe is the last frame
+            if self.t_kf is None or self.t_kf == t_last:  # the keyframe is the last frame
                 self.vel = vec / dt
             else:  # the motion since an older keyframe, over the time since it (frames omitted between)
                 self.vel = pose_to_vec(res.T_kf_cur) / max(t - self.t_kf, 1e-3)
@@ -390,5 +389,4 @@ class StereoVO:
         self.tracker.commit(out)
         if res.new_keyframe:
             self.t_kf = t
-        self.t_prev_frame = t
         return Estimate(np.asarray(vec, dtype=np.float64), np.asarray(cov, dtype=np.float64))
