@@ -40,9 +40,12 @@ from viobench.baselines.inertial import (
     CameraImuFrames,
     gravity_from_accel,
     integrate,
+    integrate_batch,
     pieces,
     so3_exp,
+    so3_exp_batch,
     so3_log,
+    so3_log_batch,
     window_samples,
 )
 
@@ -92,12 +95,14 @@ class ImuStateFilter:
     """The 18-d IMU-state UKF: `predict(obs)` over a frame interval, then `update(z, R)` or `skip()`."""
 
     def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise(),
-                 name: str = "IMU-state", time_offset: float = 0.0, stationarity: Stationarity = Stationarity()):
+                 name: str = "IMU-state", time_offset: float = 0.0, stationarity: Stationarity = Stationarity(),
+                 vectorized: bool = True):
         if not np.isfinite(time_offset) or abs(time_offset) > 1.0:
             raise ValueError(f"imu time offset must be a finite number of seconds within [-1, 1], got {time_offset!r}")
         self.frames, self.points, self.noise, self.name = frames, points, noise, name
         self.time_offset = float(time_offset)
         self.stationarity = stationarity  # when a window is still, and the zero-motion update's R
+        self.vectorized = bool(vectorized)  # False: one model call per sigma point (the reference, same result)
         self.zops = RotationStateOps(6, rotvec_blocks=[3])
         self.ukf: UnscentedKalmanFilter | None = None
         self.last_sample = None
@@ -124,6 +129,27 @@ class ImuStateFilter:
         T = self.frames.T_ci @ make_pose(so3_exp(x[DR]), x[DP]) @ self.frames.T_ic
         return np.concatenate([T[:3, 3], so3_log(T[:3, :3])])
 
+    # The filter's models over all sigma points at once (rows): the same floating-point operations as
+    # `_fx` / `_hx` on each row, about 4x faster; `tests/test_inertial_batch.py` checks them against those.
+    def _fx_batch(self, X, u, compose: bool = False):
+        R, p, v1, g1 = integrate_batch(u, X[:, V], X[:, G], X[:, BG], X[:, BA])
+        out = X.copy()
+        if compose:
+            R0 = so3_exp_batch(X[:, DR])
+            out[:, DP] = X[:, DP] + (R0 @ p[:, :, None])[:, :, 0]
+            out[:, DR] = so3_log_batch(R0 @ R)
+        else:
+            out[:, DP] = p
+            out[:, DR] = so3_log_batch(R)
+        out[:, V] = v1
+        norm = np.sqrt((g1[:, None, :] @ g1[:, :, None])[:, 0, 0])
+        out[:, G] = GRAVITY * g1 / np.maximum(norm, 1e-6)[:, None]
+        return out
+
+    def _hx_batch(self, X):
+        T = self.frames.T_ci @ make_pose(so3_exp_batch(X[:, DR]), X[:, DP]) @ self.frames.T_ic
+        return np.concatenate([T[:, :3, 3], so3_log_batch(T[:, :3, :3])], axis=1)
+
     def _Q(self, dt: float, scale: float) -> np.ndarray:
         n = self.noise
         q = np.zeros(N)
@@ -141,8 +167,10 @@ class ImuStateFilter:
         p0 = np.zeros(N)
         p0[DP], p0[DR], p0[V], p0[G] = 1e-4, 1e-6, 15.0 ** 2, 0.05 ** 2
         p0[BG], p0[BA] = 0.002 ** 2, 0.1 ** 2
-        self.ukf = UnscentedKalmanFilter(N, 6, self._fx, self._hx, self.points, x0, np.diag(p0), self._Q(0.1, 1.0),
-                                         np.eye(6) * 1e-2, residual_z=self.zops.residual, mean_z=self.zops.mean)
+        fx, hx = (self._fx_batch, self._hx_batch) if self.vectorized else (self._fx, self._hx)
+        self.ukf = UnscentedKalmanFilter(N, 6, fx, hx, self.points, x0, np.diag(p0), self._Q(0.1, 1.0),
+                                         np.eye(6) * 1e-2, residual_z=self.zops.residual, mean_z=self.zops.mean,
+                                         vectorized=self.vectorized)
 
     # -------------------------------------------------------------- steps
     def predict(self, obs: dict, t0: float, t1: float, compose: bool = False) -> None:
@@ -175,13 +203,12 @@ class ImuStateFilter:
         `since`: a fixed camera-0 pose T_anchor_prev (what was already output since the anchor); the
         output is then inv(since) T_anchor_cur, the motion over the last frame interval."""
         sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what=f"{self.name} output")
-        if since is None:
-            Z = np.array([self._hx(s) for s in sig])
-        else:
+        Z = self._hx_batch(sig) if self.vectorized else np.array([self._hx(s) for s in sig])
+        if since is not None:
             T0 = invert(np.asarray(since, dtype=float))
-            Z = pose_to_vec(T0 @ vec_to_pose(np.array([self._hx(s) for s in sig])))
+            Z = pose_to_vec(T0 @ vec_to_pose(Z))
         m = self.zops.mean(Z, self.points.Wm)
-        d = np.array([self.zops.residual(z, m) for z in Z])
+        d = self.zops.residual(Z, m) if self.vectorized else np.array([self.zops.residual(z, m) for z in Z])
         C = (d.T * self.points.Wc) @ d
         return m, 0.5 * (C + C.T)
 

@@ -42,6 +42,53 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return th / (2.0 * np.sin(th)) * v
 
 
+def _hat(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices (K, 3, 3) of vectors (K, 3)."""
+    W = np.zeros(w.shape[:1] + (3, 3))
+    W[:, 0, 1], W[:, 0, 2] = -w[:, 2], w[:, 1]
+    W[:, 1, 0], W[:, 1, 2] = w[:, 2], -w[:, 0]
+    W[:, 2, 0], W[:, 2, 1] = -w[:, 1], w[:, 0]
+    return W
+
+
+def so3_exp_batch(w: np.ndarray) -> np.ndarray:
+    """`so3_exp` of each row of w (K, 3), as (K, 3, 3); the same floating-point operations, row by row."""
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    th2 = (w[:, None, :] @ w[:, :, None])[:, 0, 0]
+    W = _hat(w)
+    WW = W @ W
+    out = np.empty_like(W)
+    small = th2 < 1e-12
+    if small.any():
+        Ws = W[small]
+        out[small] = np.eye(3) + Ws + (0.5 * Ws) @ Ws
+    big = ~small
+    if big.any():
+        t2 = th2[big]
+        th = np.sqrt(t2)
+        out[big] = (np.eye(3) + (np.sin(th) / th)[:, None, None] * W[big]
+                    + ((1.0 - np.cos(th)) / t2)[:, None, None] * WW[big])
+    return out
+
+
+def so3_log_batch(R: np.ndarray) -> np.ndarray:
+    """`so3_log` of each matrix of R (K, 3, 3), as (K, 3); the same floating-point operations, row by row."""
+    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    out = 0.5 * v
+    near_pi = th > np.pi - 1e-4
+    general = (th >= 1e-6) & ~near_pi
+    if general.any():
+        t = th[general]
+        out[general] = (t / (2.0 * np.sin(t)))[:, None] * v[general]
+    if near_pi.any():
+        from scipy.spatial.transform import Rotation
+
+        out[near_pi] = Rotation.from_matrix(R[near_pi]).as_rotvec()
+    return out
+
+
 def window_samples(obs: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The valid samples of an observation's IMU window: times (M,), accel (M, 3), gyro (M, 3), sorted."""
     mask = np.asarray(obs["imu_mask"]).astype(bool)
@@ -85,6 +132,28 @@ def integrate(segs, v0: np.ndarray, g0: np.ndarray, bg: np.ndarray | None = None
         v += a * dt
         R = R @ dR
     return R, p, R.T @ v, R.T @ g0
+
+
+def integrate_batch(segs, v0: np.ndarray, g0: np.ndarray, bg: np.ndarray, ba: np.ndarray):
+    """`integrate` from K states at once (v0, g0, bg, ba: (K, 3)): (R (K, 3, 3), p, v1, g1 (K, 3)).
+
+    The same floating-point operations as `integrate` on each row (numpy's batched matmul makes the same
+    BLAS call per matrix), so a filter's result does not change with it; `tests/test_inertial_batch.py` checks it."""
+    v = np.array(v0, dtype=np.float64)
+    g0 = np.ascontiguousarray(g0, dtype=np.float64)
+    bg = np.ascontiguousarray(bg, dtype=np.float64)
+    ba = np.ascontiguousarray(ba, dtype=np.float64)
+    R = np.broadcast_to(np.eye(3), (len(v), 3, 3))
+    p = np.zeros_like(v)
+    for dt, f, w in segs:
+        dR = so3_exp_batch((w - bg) * dt)
+        Rm = R @ so3_exp_batch((w - bg) * (0.5 * dt))
+        a = (Rm @ (f - ba)[:, :, None])[:, :, 0] + g0
+        p += v * dt + 0.5 * a * dt * dt
+        v += a * dt
+        R = R @ dR
+    Rt = np.ascontiguousarray(R).transpose(0, 2, 1)
+    return np.ascontiguousarray(R), p, (Rt @ v[:, :, None])[:, :, 0], (Rt @ g0[:, :, None])[:, :, 0]
 
 
 def gravity_from_accel(acc: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from viobench.ukf import SigmaPoints, UnscentedKalmanFilter
+from viobench.ukf import SigmaPoints, UKFNumericalError, UnscentedKalmanFilter
 from viobench.ukf_ops import (
     RotationStateOps,
     angle_residual,
@@ -133,6 +133,30 @@ def test_linear_model_equals_closed_form_kf_and_filterpy(alpha):
         assert ukf.log_likelihood == pytest.approx(ref.log_likelihood, abs=1e-9)
         np.testing.assert_array_equal(ukf.P, ukf.P.T)
     assert ukf.step == 50
+
+
+def test_vectorized_models_equal_filterpy_and_the_per_point_filter():
+    """`vectorized=True`: fx / hx map all sigma points (rows) at once; the filter is otherwise the same."""
+    fk = pytest.importorskip("filterpy.kalman")
+    rng = np.random.default_rng(12)
+    x0 = np.array([0.0, 1.0, 0.0, -1.0])
+    zs = simulate_cv(rng, 30, x0, hx_pos, np.array([0.5, 0.5]))
+    vec = UnscentedKalmanFilter(4, 2, lambda X, u=None: X @ F.T, lambda X: X @ H.T, SigmaPoints(4, 0.5), x0,
+                                np.eye(4), Q_CV, R_POS, residual_x=lambda a, b: a - b, vectorized=True)
+    one = make_cv_ukf(0.5)
+    ref = fk.UnscentedKalmanFilter(4, 2, DT, hx_pos, lambda x, dt: F @ x, fk.MerweScaledSigmaPoints(4, 0.5, 2.0, 1.0))
+    ref.x, ref.P, ref.Q, ref.R = x0.copy(), np.eye(4), Q_CV.copy(), R_POS.copy()
+    for z in zs:
+        for f in (vec, one, ref):
+            f.predict()
+            f.update(z)
+        np.testing.assert_allclose(vec.x, ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(vec.P, ref.P, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(vec.x, one.x, rtol=0, atol=1e-12)
+    bad = UnscentedKalmanFilter(4, 2, lambda X, u=None: X[0], lambda X: X @ H.T, SigmaPoints(4, 0.5), x0,
+                                np.eye(4), Q_CV, R_POS, vectorized=True)
+    with pytest.raises(UKFNumericalError, match="vectorized fx returned shape"):
+        bad.predict()
 
 
 def test_linear_model_small_alpha_matches_kf():

@@ -236,7 +236,7 @@ class SigmaPoints:
 # --------------------------------------------------------------------------------------------
 
 
-def _unscented_transform(sigmas, Wm, Wc, noise, mean_fn, residual_fn):
+def _unscented_transform(sigmas, Wm, Wc, noise, mean_fn, residual_fn, vectorized=False):
     """Weighted mean and covariance (+ noise) of transformed sigma points (rows of ``sigmas``)."""
     if mean_fn is None:
         # sum_i Wm_i X_i, written about X_0 (the weights sum to one): for small alpha the weights
@@ -246,6 +246,8 @@ def _unscented_transform(sigmas, Wm, Wc, noise, mean_fn, residual_fn):
         mean = np.asarray(mean_fn(sigmas, Wm), dtype=float).reshape(-1)
     if residual_fn is None:
         d = sigmas - mean
+    elif vectorized:
+        d = np.asarray(residual_fn(sigmas, mean), dtype=float)
     else:
         d = np.array([residual_fn(s, mean) for s in sigmas], dtype=float)
     cov = (d.T * Wc) @ d
@@ -283,6 +285,10 @@ class UnscentedKalmanFilter:
     add_x : callable ``(x, dx) -> x [+] dx``, optional
         State "plus", used to place sigma points and to apply the correction ``K v``. Default
         ``x + dx``. For rotation-vector states use :class:`RotationStateOps`.
+    vectorized : bool
+        ``fx`` and ``hx`` take all sigma points at once (the (2n+1, n) array, returning one row per
+        point), and ``residual_x`` / ``residual_z`` take a stack of rows as their first argument as well
+        as one vector. Default False: one call per sigma point.
 
     Attributes after a step: ``x``, ``P``; ``x_prior``, ``P_prior`` (after ``predict``); ``x_post``,
     ``P_post``, ``K``, ``y`` (innovation v), ``S`` (``P_y``), ``Pxz``, ``z``, ``zp`` (predicted
@@ -308,6 +314,7 @@ class UnscentedKalmanFilter:
         mean_x: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
         mean_z: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
         add_x: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        vectorized: bool = False,
     ):
         self.dim_x = int(dim_x)
         self.dim_z = int(dim_z)
@@ -322,6 +329,7 @@ class UnscentedKalmanFilter:
         self.mean_x = mean_x
         self.mean_z = mean_z
         self.add_x = add_x
+        self.vectorized = bool(vectorized)
         what = "initialisation"
         self.x = _as_vec(x0, self.dim_x, "x0", what)
         self.P = _symmetrise(_as_cov(P0, self.dim_x, "P0", what))
@@ -355,6 +363,24 @@ class UnscentedKalmanFilter:
         self.n_jitter += int(self.points.jittered)
         return sigmas
 
+    def _measure(self, sigmas: np.ndarray, what: str, hx_kwargs: dict) -> np.ndarray:
+        """hx of every sigma point, as rows."""
+        if self.vectorized:
+            sig_h = np.asarray(self.hx(sigmas, **hx_kwargs), dtype=float)
+            if sig_h.shape != (len(sigmas), self.dim_z):
+                raise UKFNumericalError(f"{what}: vectorized hx returned shape {sig_h.shape}, "
+                                        f"expected ({len(sigmas)}, {self.dim_z})")
+            return sig_h
+        hs = []
+        for i, s in enumerate(sigmas):
+            h = np.asarray(self.hx(s, **hx_kwargs), dtype=float).reshape(-1)
+            if h.shape != (self.dim_z,):
+                raise UKFNumericalError(
+                    f"{what}: hx returned shape {h.shape} for sigma point {i}, expected ({self.dim_z},)"
+                )
+            hs.append(h)
+        return np.array(hs)
+
     def _add(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
         return x + dx if self.add_x is None else np.asarray(self.add_x(x, dx), dtype=float)
 
@@ -370,17 +396,22 @@ class UnscentedKalmanFilter:
         what = f"step {self.step} predict"
         Qk = self.Q if Q is None else _as_cov(Q, self.dim_x, "Q", what)
         sigmas = self._sigmas(what)
-        out = np.empty_like(sigmas)
-        for i, s in enumerate(sigmas):
-            fs = np.asarray(self.fx(s, u, **fx_kwargs), dtype=float).reshape(-1)
-            if fs.shape != (self.dim_x,):
-                raise UKFNumericalError(
-                    f"{what}: fx returned shape {fs.shape} for sigma point {i}, expected ({self.dim_x},)"
-                )
-            out[i] = fs
+        if self.vectorized:
+            out = np.asarray(self.fx(sigmas, u, **fx_kwargs), dtype=float)
+            if out.shape != sigmas.shape:
+                raise UKFNumericalError(f"{what}: vectorized fx returned shape {out.shape}, expected {sigmas.shape}")
+        else:
+            out = np.empty_like(sigmas)
+            for i, s in enumerate(sigmas):
+                fs = np.asarray(self.fx(s, u, **fx_kwargs), dtype=float).reshape(-1)
+                if fs.shape != (self.dim_x,):
+                    raise UKFNumericalError(
+                        f"{what}: fx returned shape {fs.shape} for sigma point {i}, expected ({self.dim_x},)"
+                    )
+                out[i] = fs
         if not np.all(np.isfinite(out)):
             raise UKFNumericalError(f"{what}: fx returned non-finite values (NaN/inf)")
-        x, P, _ = _unscented_transform(out, self.Wm, self.Wc, Qk, self.mean_x, self.residual_x)
+        x, P, _ = _unscented_transform(out, self.Wm, self.Wc, Qk, self.mean_x, self.residual_x, self.vectorized)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
             raise UKFNumericalError(f"{what}: predicted mean/covariance is non-finite")
         self.sigmas_f = out
@@ -407,22 +438,16 @@ class UnscentedKalmanFilter:
         Rk = self.R if R is None else _as_cov(R, self.dim_z, "R", what)
 
         sigmas = self._sigmas(what)
-        hs = []
-        for i, s in enumerate(sigmas):
-            h = np.asarray(self.hx(s, **hx_kwargs), dtype=float).reshape(-1)
-            if h.shape != (self.dim_z,):
-                raise UKFNumericalError(
-                    f"{what}: hx returned shape {h.shape} for sigma point {i}, expected ({self.dim_z},)"
-                )
-            hs.append(h)
-        sig_h = np.array(hs)
+        sig_h = self._measure(sigmas, what, hx_kwargs)
         if not np.all(np.isfinite(sig_h)):
             raise UKFNumericalError(f"{what}: hx returned non-finite values (NaN/inf)")
 
-        zp, S, dz = _unscented_transform(sig_h, self.Wm, self.Wc, Rk, self.mean_z, self.residual_z)
+        zp, S, dz = _unscented_transform(sig_h, self.Wm, self.Wc, Rk, self.mean_z, self.residual_z, self.vectorized)
         S = _symmetrise(S)
         if self.residual_x is None:
             dx = sigmas - self.x
+        elif self.vectorized:
+            dx = np.asarray(self.residual_x(sigmas, self.x), dtype=float)
         else:
             dx = np.array([self.residual_x(s, self.x) for s in sigmas], dtype=float)
         Pxz = (dx.T * self.Wc) @ dz

@@ -182,14 +182,16 @@ class RotationStateOps:
         return out
 
     def residual(self, a, b) -> np.ndarray:
-        """``a [-] b``: ``Log(Exp(phi_b)^-1 Exp(phi_a))`` for rotation blocks, wrapped angles."""
+        """``a [-] b``: ``Log(Exp(phi_b)^-1 Exp(phi_a))`` for rotation blocks, wrapped angles.
+
+        ``a`` may be a stack of rows (k, dim): the residual of each row against ``b``."""
         a = np.asarray(a, dtype=float)
         b = np.asarray(b, dtype=float)
         out = a - b
         for s in self.rot_slices:
-            out[s] = (Rotation.from_rotvec(b[s]).inv() * Rotation.from_rotvec(a[s])).as_rotvec()
+            out[..., s] = (Rotation.from_rotvec(b[s]).inv() * Rotation.from_rotvec(a[..., s])).as_rotvec()
         if self.angle_indices:
-            out[self.angle_indices] = wrap_angle(out[self.angle_indices])
+            out[..., self.angle_indices] = wrap_angle(out[..., self.angle_indices])
         return out
 
     def mean(self, sigmas, weights) -> np.ndarray:
