@@ -363,6 +363,23 @@ class UnscentedKalmanFilter:
         self.n_jitter += int(self.points.jittered)
         return sigmas
 
+    def _propagate(self, sigmas: np.ndarray, u, what: str, fx_kwargs: dict) -> np.ndarray:
+        """fx of every sigma point, as rows."""
+        if self.vectorized:
+            out = np.asarray(self.fx(sigmas, u, **fx_kwargs), dtype=float)
+            if out.shape != sigmas.shape:
+                raise UKFNumericalError(f"{what}: vectorized fx returned shape {out.shape}, expected {sigmas.shape}")
+            return out
+        out = np.empty_like(sigmas)
+        for i, s in enumerate(sigmas):
+            fs = np.asarray(self.fx(s, u, **fx_kwargs), dtype=float).reshape(-1)
+            if fs.shape != (self.dim_x,):
+                raise UKFNumericalError(
+                    f"{what}: fx returned shape {fs.shape} for sigma point {i}, expected ({self.dim_x},)"
+                )
+            out[i] = fs
+        return out
+
     def _measure(self, sigmas: np.ndarray, what: str, hx_kwargs: dict) -> np.ndarray:
         """hx of every sigma point, as rows."""
         if self.vectorized:
@@ -396,19 +413,7 @@ class UnscentedKalmanFilter:
         what = f"step {self.step} predict"
         Qk = self.Q if Q is None else _as_cov(Q, self.dim_x, "Q", what)
         sigmas = self._sigmas(what)
-        if self.vectorized:
-            out = np.asarray(self.fx(sigmas, u, **fx_kwargs), dtype=float)
-            if out.shape != sigmas.shape:
-                raise UKFNumericalError(f"{what}: vectorized fx returned shape {out.shape}, expected {sigmas.shape}")
-        else:
-            out = np.empty_like(sigmas)
-            for i, s in enumerate(sigmas):
-                fs = np.asarray(self.fx(s, u, **fx_kwargs), dtype=float).reshape(-1)
-                if fs.shape != (self.dim_x,):
-                    raise UKFNumericalError(
-                        f"{what}: fx returned shape {fs.shape} for sigma point {i}, expected ({self.dim_x},)"
-                    )
-                out[i] = fs
+        out = self._propagate(sigmas, u, what, fx_kwargs)
         if not np.all(np.isfinite(out)):
             raise UKFNumericalError(f"{what}: fx returned non-finite values (NaN/inf)")
         x, P, _ = _unscented_transform(out, self.Wm, self.Wc, Qk, self.mean_x, self.residual_x, self.vectorized)
