@@ -41,6 +41,6 @@ def test_wheel_contents(tmp_path):
         assert must in names, must
     tops = {n.split("/", 1)[0] for n in names if not n.split("/", 1)[0].endswith(".dist-info")}
     assert tops == {"viobench"}, tops
-    # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + the published entries (3065 records; the wheel
-    # was 28.3 MB at 2660) + code
+    # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + the published entries (3610 records; the wheel
+    # was 28.3 MB at 2660, 31.8 MB at 3610: about 3.7 KB a record) + code
     assert wheel.stat().st_size < 32_000_000
