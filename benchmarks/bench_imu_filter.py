@@ -57,6 +57,8 @@ class _Filtered:
 
     def reset(self, info, seed):
         self.model.reset(info, seed)
+        if not isinstance(getattr(self.model, "filter", None), imu_state.ImuStateFilter):
+            raise SystemExit(f"{type(self.model).__name__} has no IMU-state filter (`.filter`); try --model ukf-vio")
         self.model.filter.vectorized = self.vectorized
 
     def step(self, obs):
