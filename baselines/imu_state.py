@@ -130,7 +130,8 @@ class ImuStateFilter:
         return np.concatenate([T[:3, 3], so3_log(T[:3, :3])])
 
     # The filter's models over all sigma points at once (rows): the same floating-point operations as
-    # `_fx` / `_hx` on each row, about 4x faster; `tests/test_inertial_batch.py` checks them against those.
+    # `_fx` / `_hx` on each row, 5-6x faster (`benchmarks/bench_imu_filter.py`); `tests/test_inertial_batch.py`
+    # checks them against those.
     def _fx_batch(self, X, u, compose: bool = False):
         R, p, v1, g1 = integrate_batch(u, X[:, V], X[:, G], X[:, BG], X[:, BA])
         out = X.copy()

@@ -152,8 +152,9 @@ def integrate_batch(segs, v0: np.ndarray, g0: np.ndarray, bg: np.ndarray, ba: np
         p += v * dt + 0.5 * a * dt * dt
         v += a * dt
         R = R @ dR
-    Rt = np.ascontiguousarray(R).transpose(0, 2, 1)
-    return np.ascontiguousarray(R), p, (Rt @ v[:, :, None])[:, :, 0], (Rt @ g0[:, :, None])[:, :, 0]
+    R = np.ascontiguousarray(R)  # a broadcast identity when there was no piece
+    Rt = R.transpose(0, 2, 1)
+    return R, p, (Rt @ v[:, :, None])[:, :, 0], (Rt @ g0[:, :, None])[:, :, 0]
 
 
 def gravity_from_accel(acc: np.ndarray) -> np.ndarray:
