@@ -6,6 +6,7 @@
 Modules (flat):
 
 - `records`   loading records from results stores and entries folders, validated against `schema.json`
+- `entries_archive` the published records as one tar.gz in the wheel, unpacked once into the cache
 - `build`     the boards (one per protocol, and per dataset group for other records): rows, ranks, runs table
 - `units`     a board's grid and each model's cells on it as (sequence, seed, condition) arrays
 - `rowfigures` the figures of a row (which cells each needs), mCE and relative mCE, the columns
@@ -23,6 +24,7 @@ Modules (flat):
 - `demo`      synthetic records for tests (made-up numbers; never published)
 
 Data: `schema.json` (JSON Schema, draft 2020-12, of ResultRecord v1), `entries/*.json` (the records the
-project publishes, measured by `viobench run`), `reference/` (the paper's tables, as reported).
+project publishes, measured by `viobench run`; a wheel carries them as `entries.tar.gz`), `reference/` (the
+paper's tables, as reported).
 See docs/LEADERBOARD.md.
 """

@@ -4,7 +4,8 @@
     validate_schema(obj, where)                           RecordError naming the file and the JSON path
 
 A source is either a results folder (a folder with `records/`, as `viobench run` writes) or a folder of
-record JSON files (`leaderboard/entries/`, the records the project publishes). Every file is checked twice:
+record JSON files (`leaderboard/entries/`, the records the project publishes; a wheel ships them as one
+archive, see `entries_archive`). Every file is checked twice:
 against the JSON Schema (draft 2020-12, with `jsonschema` when installed) and by
 `viobench.results.validate` (the record reader's own rules). With `skip_invalid` (what `viobench leaderboard`
 uses), a file that does not read, parse or validate is named in `Loaded.problems` and the others load.
@@ -18,11 +19,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
+from viobench.leaderboard.entries_archive import entries_dir
 from viobench.results import RecordError, ResultRecord
 
 HERE = Path(__file__).resolve().parent
 SCHEMA_PATH = HERE / "schema.json"
-ENTRIES_DIR = HERE / "entries"
 REFERENCE_DIR = HERE / "reference"
 
 
@@ -124,7 +125,7 @@ def load_sources(sources: Iterable[str | Path] | None = None, *, skip_invalid: b
     and what is wrong) and loading goes on."""
     out = Loaded()
     seen: set[str] = set()
-    for src in (list(sources) if sources else [ENTRIES_DIR]):
+    for src in (list(sources) if sources else [entries_dir()]):
         out.sources.append(str(src))
         for p in record_files(src):
             try:

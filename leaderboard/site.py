@@ -79,9 +79,9 @@ def write_leaderboard(sources: Iterable[str | Path] | None = None, out: str | Pa
                 links[b.slug][model] = (rel, title)
     stamp = f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} from " \
             f"{len(loaded.records)} record(s)."
-    from viobench.leaderboard.records import ENTRIES_DIR
+    from viobench.leaderboard.entries_archive import is_published
 
-    shown = ["leaderboard/entries, the project's published records" if Path(s).resolve() == ENTRIES_DIR else str(s)
+    shown = ["leaderboard/entries, the project's published records" if is_published(s) else str(s)
              for s in loaded.sources]
     md = to_markdown(boards, reference, md_images, shown, loaded.problems, profiles=links)
     html = to_html(boards, reference, figures, shown, loaded.problems, stamp, profiles=links)

@@ -15,7 +15,8 @@ import pytest
 
 from viobench.leaderboard.build import build_boards
 from viobench.leaderboard.demo import CONDITIONS, synthetic_records
-from viobench.leaderboard.records import ENTRIES_DIR, SCHEMA_PATH, load_sources, read_validated, schema
+from viobench.leaderboard.entries_archive import entries_dir
+from viobench.leaderboard.records import SCHEMA_PATH, load_sources, read_validated, schema
 from viobench.leaderboard.reference import load_reference
 from viobench.results import RecordError
 from viobench.store import ResultStore
@@ -265,7 +266,7 @@ def test_schema_is_draft_2020_12_and_entries_validate():
     s = schema()
     assert s["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     jsonschema.Draft202012Validator.check_schema(s)
-    files = sorted(ENTRIES_DIR.glob("*.json"))
+    files = sorted(entries_dir().glob("*.json"))
     assert len(files) >= 21
     for f in files:
         rec = read_validated(f)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import io
+import os
 import shutil
 import subprocess
 import sys
+import tarfile
 import zipfile
 from pathlib import Path
 
@@ -41,6 +44,22 @@ def test_wheel_contents(tmp_path):
         assert must in names, must
     tops = {n.split("/", 1)[0] for n in names if not n.split("/", 1)[0].endswith(".dist-info")}
     assert tops == {"viobench"}, tops
-    # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + the published entries (3610 records; the wheel
-    # was 28.3 MB at 2660, 31.8 MB at 3610: about 3.7 KB a record) + code
-    assert wheel.stat().st_size < 32_000_000
+    # the published records travel as one archive holding exactly the source tree's files
+    assert not [n for n in names if n.startswith("viobench/leaderboard/entries/")]
+    with zipfile.ZipFile(wheel) as z, tarfile.open(fileobj=io.BytesIO(z.read("viobench/leaderboard/entries.tar.gz"))) as tf:
+        packed = {m.name: tf.extractfile(m).read() for m in tf}
+    assert packed == {p.name: p.read_bytes() for p in (REPO / "leaderboard" / "entries").glob("*.json")}
+    # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + the published entries + code. Per-file deflated,
+    # the entries cost about 3.7 KB a record (31.8 MB at 3610 records); as one tar.gz about 1.25 KB a record
+    # (4.5 MB at 3610, a 23.1 MB wheel)
+    assert wheel.stat().st_size < 27_000_000
+    # installed, the wheel finds its records: unpacked once into the cache
+    target, cache = tmp_path / "site", tmp_path / "cache"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    code = ("import viobench.leaderboard.entries_archive as ea; d = ea.entries_dir(); "
+            "print(ea.__file__); print(d); print(len(list(d.glob('*.json'))))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(target), "VIOBENCH_CACHE": str(cache)}).stdout.split("\n")
+    assert Path(out[0]).is_relative_to(target) and Path(out[1]).parent == cache / "leaderboard"
+    assert int(out[2]) == len(packed)
