@@ -86,6 +86,8 @@ def unpack(archive: str | Path, cache: str | Path | None = None) -> Path:
         except OSError:  # another process unpacked the same archive first
             if not dest.is_dir():
                 raise
+    except EntriesError:
+        raise
     except (OSError, tarfile.TarError, EOFError) as e:
         raise EntriesError(f"{archive}: cannot be unpacked ({type(e).__name__}: {e})") from None
     finally:

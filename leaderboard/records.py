@@ -5,10 +5,10 @@
 
 A source is either a results folder (a folder with `records/`, as `viobench run` writes) or a folder of
 record JSON files (`leaderboard/entries/`, the records the project publishes; a wheel ships them as one
-archive, see `entries_archive`). Every file is checked twice:
-against the JSON Schema (draft 2020-12, with `jsonschema` when installed) and by
-`viobench.results.validate` (the record reader's own rules). With `skip_invalid` (what `viobench leaderboard`
-uses), a file that does not read, parse or validate is named in `Loaded.problems` and the others load.
+archive, see `entries_archive`). Every file is checked twice: against the JSON Schema (draft 2020-12, with
+`jsonschema` when installed) and by `viobench.results.validate` (the record reader's own rules). With
+`skip_invalid` (what `viobench leaderboard` uses), a file that does not read, parse or validate is named in
+`Loaded.problems` and the others load.
 """
 
 from __future__ import annotations

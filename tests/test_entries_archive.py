@@ -60,7 +60,7 @@ def test_missing_and_unsafe_archives_are_named(tmp_path, monkeypatch):
         info = tarfile.TarInfo("../escape.json")
         info.size = 2
         tf.addfile(info, io.BytesIO(b"{}"))
-    with pytest.raises(ea.EntriesError, match=r"unexpected member '\.\./escape\.json'"):
+    with pytest.raises(ea.EntriesError, match=r"^\S+: unexpected member '\.\./escape\.json'"):
         ea.entries_dir(tmp_path)
     assert not (tmp_path / "cache" / "escape.json").exists()
     assert not [p for p in (tmp_path / "cache" / "leaderboard").iterdir()]  # the partial unpack is removed
