@@ -9,7 +9,8 @@ A source checkout (and an editable install) reads `leaderboard/entries/*.json` d
 per-file deflate, because the records share most of their text. On first use it is unpacked, once, into
 `<cache>/leaderboard/entries-<sha256[:16]>/` (`<cache>` = $VIOBENCH_CACHE, else $XDG_CACHE_HOME/viobench,
 else ~/.cache/viobench), by way of a temporary folder and a rename, so an interrupted unpack leaves nothing
-half-written. Standard library only: setup.py loads this file before viobench's dependencies exist.
+half-written. `write_archive` needs the standard library only: setup.py loads this file before
+viobench's dependencies exist.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 FOLDER = "entries"
 ARCHIVE = "entries.tar.gz"
-CACHE_ENV = "VIOBENCH_CACHE"  # as viobench.data.fingerprint
 
 
 class EntriesError(OSError):
@@ -55,10 +55,10 @@ def write_archive(folder: str | Path, out: str | Path) -> int:
 
 
 def cache_base() -> Path:
-    """`$VIOBENCH_CACHE`, else `$XDG_CACHE_HOME/viobench`, else `~/.cache/viobench`."""
-    env = os.environ.get(CACHE_ENV)
-    base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME") or "~/.cache") / "viobench"
-    return base.expanduser()
+    """viobench's cache folder, as for file digests (`viobench.data.fingerprint.cache_path`)."""
+    from viobench.data.fingerprint import cache_path  # not at import: setup.py loads this file on its own
+
+    return cache_path().parent
 
 
 def unpack(archive: str | Path, cache: str | Path | None = None) -> Path:
@@ -72,7 +72,7 @@ def unpack(archive: str | Path, cache: str | Path | None = None) -> Path:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".entries-", dir=parent))
     except OSError as e:
-        raise EntriesError(f"cannot unpack the published records into {parent} ({e}); set ${CACHE_ENV} to a "
+        raise EntriesError(f"cannot unpack the published records into {parent} ({e}); set $VIOBENCH_CACHE to a "
                            f"writable folder") from None
     try:
         with tarfile.open(archive, mode="r:gz") as tf:
