@@ -51,7 +51,7 @@ def test_wheel_contents(tmp_path):
     assert packed == {p.name: p.read_bytes() for p in (REPO / "leaderboard" / "entries").glob("*.json")}
     # 5.6 MB of data + 13.9 MB of fp16 `proposed` weights + the published entries + code. Per-file deflated,
     # the entries cost about 3.7 KB a record (31.8 MB at 3610 records); as one tar.gz about 1.2 KB a record
-    # (4.5 MB at 3610 records, 5.0 MB and a 23.6 MB wheel at 4043)
+    # (4.5 MB at 3610 records, 5.0 MB and a 23.6 MB wheel at 4043, 5.3 MB and a 23.9 MB wheel at 4306)
     assert wheel.stat().st_size < 27_000_000
     # installed, the wheel finds its records: unpacked once into the cache
     target, cache = tmp_path / "site", tmp_path / "cache"
