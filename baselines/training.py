@@ -70,6 +70,7 @@ from viobench.baselines.training_data import (  # noqa: F401  (re-exported)
     EpochBatches,
     TrainingData,
     collate,
+    photometric_draws,
     split_frames,
     training_index,
 )
@@ -109,6 +110,7 @@ class Recipe:
     checkpoint_every: int = 100  # optimiser steps between mid-epoch checkpoints
     mirror: float = 0.0  # probability that a training window is mirrored left-right (`training_data.mirror`)
     worlds: int = 1  # procedural worlds per training sequence (embedded only; > 1 adds extra rendered worlds)
+    photometric: float = 0.0  # probability that a window gets a random gain and gamma (`training_data.photometric`)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):
@@ -116,6 +118,8 @@ class Recipe:
             raise ValueError(f"recipe keep must be 'best' or 'last', got {self.keep!r}")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"recipe mirror is a probability in [0, 1], got {self.mirror!r}")
+        if not 0.0 <= self.photometric <= 1.0:
+            raise ValueError(f"recipe photometric is a probability in [0, 1], got {self.photometric!r}")
         if not isinstance(self.worlds, int) or self.worlds < 1:
             raise ValueError(f"recipe worlds must be an integer >= 1, got {self.worlds!r}")
 
@@ -130,6 +134,8 @@ class Recipe:
         d["sequences"] = list(self.sequences)
         if d["worlds"] == 1:  # the default: kept out, so checkpoints and sidecars from before it still match
             del d["worlds"]
+        if not d["photometric"]:  # likewise
+            del d["photometric"]
         return d
 
 
@@ -262,14 +268,16 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
           dataset: str = "embedded", root: str | None = None, device: str = "auto", resume: bool = False,
           epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
           sequences: list[str] | None = None, progress: bool = True, install: bool = True,
-          threads: int | None = 1, seed: int | None = None, prefetch: bool = True, worlds: int | None = None) -> dict:
+          threads: int | None = 1, seed: int | None = None, prefetch: bool = True, worlds: int | None = None,
+          photometric: float | None = None) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
     `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
     `max_steps` stops after that many optimiser steps in total (tests; the checkpoint then allows resuming).
     `threads`: torch.set_num_threads (default 1; None leaves it). `seed` replaces the recipe's training seed.
     `prefetch` builds each batch in a background thread while the previous one trains (same batches).
-    `worlds` replaces the recipe's number of procedural worlds per training sequence."""
+    `worlds` replaces the recipe's number of procedural worlds per training sequence, `photometric` its
+    probability of the photometric augmentation."""
     import torch
     from tqdm import tqdm
 
@@ -281,7 +289,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     if dataset != "embedded" and worlds is None and recipe.worlds > 1:
         worlds = 1  # a KITTI root has one world: the recipe's extra rendered worlds do not exist there
     recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed,
-                            worlds=worlds)
+                            worlds=worlds, photometric=photometric)
     from viobench.data.embedded import SPLITS
 
     leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))
@@ -367,7 +375,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         draws = rng.integers(0, len(corrs), size=len(index))
         cseeds = rng.integers(0, 2 ** 31 - 1, size=len(index))
         mirrored = rng.random(len(index)) < recipe.mirror if recipe.mirror else np.zeros(len(index), bool)
-        specs = [[(*index[i], corrs[draws[i]], int(cseeds[i]), bool(mirrored[i]))
+        photo = photometric_draws(rng, len(index), recipe.photometric)  # drawn last: p = 0 keeps the batches
+        specs = [[(*index[i], corrs[draws[i]], int(cseeds[i]), bool(mirrored[i]), photo[i])
                   for i in order[b * recipe.batch_size:(b + 1) * recipe.batch_size]] for b in range(steps_per_epoch)]
         net.train()
         bar = tqdm(total=steps_per_epoch, initial=batch_in_epoch, desc=f"{model} epoch {epoch + 1}/{recipe.epochs}",

@@ -1,5 +1,5 @@
 """Training samples for the learned models: windows read through the env, the split, the epoch's index,
-batches, the mirror augmentation and a one-batch-ahead prefetch (docs/TRAINING.md, "Data and split").
+batches, the mirror and photometric augmentations and a one-batch-ahead prefetch (docs/TRAINING.md, "Data and split").
 
 Windows are read exactly as a model sees them at test time (`make_kitti_env(..., reveal_ground_truth=True)`,
 native images, optionally corrupted), then resized with `resize_gray` (the runtime models' `prepare_image`).
@@ -23,6 +23,9 @@ from viobench.corruptions.registry import sequence_id
 IMU_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0], np.float32)
 # camera 0 x right, y down, z forward: mirroring negates t_x, and the rotation vector's r_y and r_z
 POSE_MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+# the photometric augmentation's ranges: gain uniform in PHOTO_GAIN, log(gamma) uniform in +-PHOTO_LOG_GAMMA
+PHOTO_GAIN = (0.7, 1.3)
+PHOTO_LOG_GAMMA = 0.3
 
 
 def world_key(name: str, world: int) -> str:
@@ -176,6 +179,24 @@ def mirror(w: dict) -> dict:
             "target": w["target"] * POSE_MIRROR}
 
 
+def photometric(w: dict, gain: float, gamma: float) -> dict:
+    """The window under another exposure and tone curve: each pixel I -> 255 gain (I / 255)^gamma, rounded
+    and clipped, the same curve on every frame of the window (brightness constancy holds within it)."""
+    i = np.arange(256, dtype=np.float64)
+    lut = np.clip(np.rint(gain * 255.0 ** (1.0 - gamma) * i ** gamma), 0, 255).astype(np.uint8)  # gamma 1: gain * I
+    return {**w, "images": lut[w["images"]]}
+
+
+def photometric_draws(rng: np.random.Generator, n: int, p: float) -> list[tuple[float, float] | None]:
+    """Per window, (gain, gamma) with probability `p`, else None; draws nothing when p is 0."""
+    if not p:
+        return [None] * n
+    on = rng.random(n) < p
+    gains = rng.uniform(*PHOTO_GAIN, size=n)
+    gammas = np.exp(rng.uniform(-PHOTO_LOG_GAMMA, PHOTO_LOG_GAMMA, size=n))
+    return [(float(g), float(c)) if o else None for o, g, c in zip(on, gains, gammas)]
+
+
 def collate(windows: list[dict]) -> dict[str, np.ndarray]:
     b = {k: np.stack([w[k] for w in windows]) for k in ("images", "imu", "imu_mask", "target")}
     b["images"] = b["images"].astype(np.float32) * (1.0 / 255.0)  # exactly prepare_image's values
@@ -185,7 +206,8 @@ def collate(windows: list[dict]) -> dict[str, np.ndarray]:
 class EpochBatches:
     """An epoch's batches in order, each built one batch ahead in a background thread (image decoding,
     corruptions and resizing release the GIL, so they overlap the optimiser step). `specs[b]` lists the
-    (sequence, k, corruption, seed, mirrored) of batch b. The batches do not depend on the timing."""
+    (sequence, k, corruption, seed, mirrored[, (gain, gamma) or None]) of batch b. The batches do not
+    depend on the timing."""
 
     def __init__(self, data: TrainingData, specs: list[list[tuple]], start: int = 0, prefetch: bool = True):
         self.data, self.specs, self.start = data, specs, start
@@ -193,8 +215,11 @@ class EpochBatches:
 
     def _build(self, b: int) -> dict:
         ws = []
-        for name, k, corruption, seed, mirrored in self.specs[b]:
+        for spec in self.specs[b]:
+            name, k, corruption, seed, mirrored = spec[:5]
             w = self.data.window(name, k, corruption=corruption, seed=seed)
+            if len(spec) > 5 and spec[5] is not None:
+                w = photometric(w, *spec[5])
             ws.append(mirror(w) if mirrored else w)
         return collate(ws)
 

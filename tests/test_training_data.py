@@ -127,3 +127,46 @@ def test_a_second_world_doubles_the_scenery_not_the_motion(prepared_04):
     for key in ("imu", "imu_mask", "target", "valid"):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert np.abs(a["images"].astype(int) - b["images"]).mean() > 10
+
+
+def test_photometric_is_the_gain_and_gamma_curve_on_every_frame(data):
+    import cv2
+
+    w = data.window("06", 12)
+    assert w["images"].dtype == np.uint8
+    same = D.photometric(w, 1.0, 1.0)
+    np.testing.assert_array_equal(same["images"], w["images"])
+    bright = D.photometric(w, 1.25, 1.0)
+    for f, g in zip(w["images"], bright["images"]):  # gamma 1: OpenCV's saturating scale is the oracle
+        np.testing.assert_array_equal(g, cv2.convertScaleAbs(f, alpha=1.25))
+    dark = D.photometric(w, 0.8, 1.3)
+    x = w["images"].astype(np.float64) / 255.0
+    want = np.clip(255.0 * 0.8 * x ** 1.3, 0, 255)
+    assert np.abs(dark["images"] - want).max() <= 0.5 + 1e-9 and not np.array_equal(dark["images"], w["images"])
+    for key in ("imu", "imu_mask", "target"):
+        np.testing.assert_array_equal(dark[key], w[key])
+
+
+def test_photometric_draws_are_seeded_and_in_range_and_none_when_off():
+    rng = np.random.default_rng(5)
+    assert D.photometric_draws(rng, 4, 0.0) == [None] * 4
+    assert rng.random() == np.random.default_rng(5).random()  # p = 0 draws nothing: earlier batches stay
+    a = D.photometric_draws(np.random.default_rng([0, 3]), 2000, 0.5)
+    assert a == D.photometric_draws(np.random.default_rng([0, 3]), 2000, 0.5)
+    on = [d for d in a if d is not None]
+    assert 900 < len(on) < 1100
+    g, c = np.array(on).T
+    assert D.PHOTO_GAIN[0] <= g.min() and g.max() <= D.PHOTO_GAIN[1]
+    assert np.all(np.abs(np.log(c)) <= D.PHOTO_LOG_GAMMA)
+    from viobench.baselines.training import Recipe
+
+    with pytest.raises(ValueError, match="photometric is a probability"):
+        Recipe(photometric=1.5)
+    assert "photometric" not in Recipe().to_dict() and Recipe(photometric=0.5).to_dict()["photometric"] == 0.5
+
+
+def test_batches_apply_the_photometric_spec(data):
+    specs = [[("06", 14, "none", 0, False, (0.8, 1.2)), ("06", 15, "none", 0, True, None)]]
+    (_, batch), = list(D.EpochBatches(data, specs, prefetch=False))
+    np.testing.assert_array_equal(batch["images"][0], D.collate([D.photometric(data.window("06", 14), 0.8, 1.2)])["images"][0])
+    np.testing.assert_array_equal(batch["images"][1], D.collate([D.mirror(data.window("06", 15))])["images"][0])

@@ -37,7 +37,7 @@ def _train(args: argparse.Namespace) -> int:
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
                       sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
                       install=not args.no_install, threads=args.threads or None, seed=args.seed,
-                      worlds=args.worlds)
+                      worlds=args.worlds, photometric=args.photometric)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -140,9 +140,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-install", action="store_true",
                    help="do not copy the final weights into the weights directory")
     p.add_argument("--worlds", type=int, default=None,
-                   help="procedural worlds per training sequence (embedded only; default: the recipe's, 1): N > 1 "
+                   help="procedural worlds per training sequence (embedded only; default: the recipe's: cpu 2, ablation and paper 1): N > 1 "
                         "also trains on N-1 extra renders of the training poses (camera 0, rendered on first use, "
                         "`viobench data prepare --split train --world K`); validation stays on world 0")
+    p.add_argument("--photometric", type=float, default=None, metavar="P",
+                   help="probability that a training window gets a random gain (0.7-1.3) and gamma (0.74-1.35), "
+                        "the same on every frame of the window (default: the recipe's, 0)")
     p.set_defaults(func=_train)
 
     a = subparsers.add_parser("ablation", help="train the missing ablation variants (every training seed), run "
