@@ -168,5 +168,6 @@ def test_photometric_draws_are_seeded_and_in_range_and_none_when_off():
 def test_batches_apply_the_photometric_spec(data):
     specs = [[("06", 14, "none", 0, False, (0.8, 1.2)), ("06", 15, "none", 0, True, None)]]
     (_, batch), = list(D.EpochBatches(data, specs, prefetch=False))
-    np.testing.assert_array_equal(batch["images"][0], D.collate([D.photometric(data.window("06", 14), 0.8, 1.2)])["images"][0])
+    want = D.collate([D.photometric(data.window("06", 14), 0.8, 1.2)])["images"][0]
+    np.testing.assert_array_equal(batch["images"][0], want)
     np.testing.assert_array_equal(batch["images"][1], D.collate([D.mirror(data.window("06", 15))])["images"][0])

@@ -140,9 +140,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-install", action="store_true",
                    help="do not copy the final weights into the weights directory")
     p.add_argument("--worlds", type=int, default=None,
-                   help="procedural worlds per training sequence (embedded only; default: the recipe's: cpu 2, ablation and paper 1): N > 1 "
-                        "also trains on N-1 extra renders of the training poses (camera 0, rendered on first use, "
-                        "`viobench data prepare --split train --world K`); validation stays on world 0")
+                   help="procedural worlds per training sequence (embedded only; default: the recipe's: cpu 2, "
+                        "ablation and paper 1): N > 1 also trains on N-1 extra renders of the training poses "
+                        "(camera 0, rendered on first use, `viobench data prepare --split train --world K`); "
+                        "validation stays on world 0")
     p.add_argument("--photometric", type=float, default=None, metavar="P",
                    help="probability that a training window gets a random gain (0.7-1.3) and gamma (0.74-1.35), "
                         "the same on every frame of the window (default: the recipe's, 0)")
