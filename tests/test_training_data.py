@@ -1,5 +1,6 @@
 """Training samples: the per-frame cache gives the env's own windows, an IMU-only corruption keeps the clean
-images, the mirror augmentation is the reflection that scipy computes, prefetching changes no batch."""
+images, the mirror augmentation is the reflection that scipy computes, the photometric one the gain-gamma
+curve, prefetching changes no batch."""
 
 from __future__ import annotations
 
