@@ -111,6 +111,7 @@ class Recipe:
     mirror: float = 0.0  # probability that a training window is mirrored left-right (`training_data.mirror`)
     worlds: int = 1  # procedural worlds per training sequence (embedded only; > 1 adds extra rendered worlds)
     photometric: float = 0.0  # probability that a window gets a random gain and gamma (`training_data.photometric`)
+    speed_balance: float = 0.0  # 0: evenly spaced windows; > 0: weighted count(speed bin)^-b (`training_data.speed_weights`)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):
@@ -120,6 +121,8 @@ class Recipe:
             raise ValueError(f"recipe mirror is a probability in [0, 1], got {self.mirror!r}")
         if not 0.0 <= self.photometric <= 1.0:
             raise ValueError(f"recipe photometric is a probability in [0, 1], got {self.photometric!r}")
+        if not 0.0 <= self.speed_balance <= 1.0:
+            raise ValueError(f"recipe speed_balance is an exponent in [0, 1], got {self.speed_balance!r}")
         if not isinstance(self.worlds, int) or self.worlds < 1:
             raise ValueError(f"recipe worlds must be an integer >= 1, got {self.worlds!r}")
 
@@ -136,6 +139,8 @@ class Recipe:
             del d["worlds"]
         if not d["photometric"]:  # likewise
             del d["photometric"]
+        if not d["speed_balance"]:  # likewise
+            del d["speed_balance"]
         return d
 
 
@@ -269,7 +274,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
           epochs: int | None = None, train_corruption: str | None = None, max_steps: int | None = None,
           sequences: list[str] | None = None, progress: bool = True, install: bool = True,
           threads: int | None = 1, seed: int | None = None, prefetch: bool = True, worlds: int | None = None,
-          photometric: float | None = None) -> dict:
+          photometric: float | None = None, speed_balance: float | None = None,
+          image_size: tuple[int, int] | None = None) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
     `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
@@ -277,7 +283,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     `threads`: torch.set_num_threads (default 1; None leaves it). `seed` replaces the recipe's training seed.
     `prefetch` builds each batch in a background thread while the previous one trains (same batches).
     `worlds` replaces the recipe's number of procedural worlds per training sequence, `photometric` its
-    probability of the photometric augmentation."""
+    probability of the photometric augmentation, `speed_balance` its speed-balancing exponent, `image_size`
+    (height, width) its input resolution."""
     import torch
     from tqdm import tqdm
 
@@ -289,7 +296,9 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     if dataset != "embedded" and worlds is None and recipe.worlds > 1:
         worlds = 1  # a KITTI root has one world: the recipe's extra rendered worlds do not exist there
     recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed,
-                            worlds=worlds, photometric=photometric)
+                            worlds=worlds, photometric=photometric, speed_balance=speed_balance,
+                            image_height=image_size[0] if image_size else None,
+                            image_width=image_size[1] if image_size else None)
     from viobench.data.embedded import SPLITS
 
     leaked = sorted(set(recipe.sequences) & set(SPLITS["test"]))

@@ -1,5 +1,5 @@
 """Training samples for the learned models: windows read through the env, the split, the epoch's index,
-batches, the mirror and photometric augmentations and a one-batch-ahead prefetch (docs/TRAINING.md,
+batches, the speed-balanced sample, the mirror and photometric augmentations and a one-batch-ahead prefetch (docs/TRAINING.md,
 "Data and split").
 
 Windows are read exactly as a model sees them at test time (`make_kitti_env(..., reveal_ground_truth=True)`,
@@ -27,6 +27,8 @@ POSE_MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
 # the photometric augmentation's ranges: gain uniform in PHOTO_GAIN, log(gamma) uniform in +-PHOTO_LOG_GAMMA
 PHOTO_GAIN = (0.7, 1.3)
 PHOTO_LOG_GAMMA = 0.3
+# the speed-balanced sample's histogram: bins of this width (m per frame interval) of a window's mean speed
+SPEED_BIN = 0.25
 
 
 def world_key(name: str, world: int) -> str:
@@ -159,6 +161,8 @@ def training_index(data: TrainingData, recipe, seq_len: int, epoch: int = 0) -> 
     if total == 0:
         raise ValueError("no training pairs: the sequences are too short for the validation split")
     windows = None if recipe.pairs_per_epoch is None else max(1, math.ceil(recipe.pairs_per_epoch / seq_len))
+    if windows is not None and windows < total and getattr(recipe, "speed_balance", 0.0):
+        return _balanced_index(data, pools, windows, recipe, seq_len, epoch)
     out: list[tuple[str, int]] = []
     for n, pool in pools.items():
         if windows is None or windows >= total:
@@ -172,6 +176,37 @@ def training_index(data: TrainingData, recipe, seq_len: int, epoch: int = 0) -> 
             pick = pool[np.minimum(len(pool) - 1, (phase + step * np.arange(m)).astype(int))]
         out += [(n, int(k)) for k in np.unique(pick)]
     return out
+
+
+def window_speeds(poses: np.ndarray, ends: np.ndarray, seq_len: int) -> np.ndarray:
+    """Each window's mean ground-truth speed, m per frame interval, over its `seq_len` intervals."""
+    step = np.linalg.norm(np.diff(np.asarray(poses)[:, :3, 3], axis=0), axis=1)  # step[j]: frames j -> j + 1
+    csum = np.concatenate([[0.0], np.cumsum(step)])
+    ends = np.asarray(ends, dtype=int)
+    return (csum[ends] - csum[ends - seq_len]) / seq_len
+
+
+def speed_weights(speeds: np.ndarray, balance: float) -> np.ndarray:
+    """Sampling weights count(bin)^-balance over `SPEED_BIN` bins of the speeds: 0 keeps the split's speed
+    distribution, 1 makes every occupied bin equally likely."""
+    bins = np.floor(np.asarray(speeds) / SPEED_BIN).astype(int)
+    _, inverse, counts = np.unique(bins, return_inverse=True, return_counts=True)
+    return counts[inverse].astype(np.float64) ** -float(balance)
+
+
+def _balanced_index(data: TrainingData, pools: dict, windows: int, recipe, seq_len: int,
+                    epoch: int) -> list[tuple[str, int]]:
+    """`windows` window ends drawn systematically (evenly spaced in cumulative weight, a seeded random phase
+    each epoch) over every training window in order, weighted by `speed_weights`; a window whose weight
+    exceeds the spacing can be drawn twice (its two copies get their own corruption and mirror draws)."""
+    names = [n for n, p in pools.items() for _ in range(len(p))]
+    ends = np.concatenate([p for p in pools.values()]).astype(int)
+    speeds = np.concatenate([window_speeds(data.seqs[n].poses, p, seq_len) for n, p in pools.items()])
+    cum = np.cumsum(speed_weights(speeds, recipe.speed_balance))
+    step = cum[-1] / windows
+    phase = np.random.default_rng([recipe.seed, epoch, 0x5EED]).random() * step if recipe.resample else 0.5 * step
+    pick = np.minimum(np.searchsorted(cum, phase + step * np.arange(windows), side="right"), len(cum) - 1)
+    return [(names[i], int(ends[i])) for i in pick]
 
 
 def mirror(w: dict) -> dict:

@@ -202,3 +202,22 @@ def test_train_cli_on_a_real_kitti_root_end_to_end(tmp_path, capsys):
     assert "test split" in capsys.readouterr().err  # never trained on
     assert main(["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "06",
                  "--max-steps", "0", "--out", str(tmp_path / "y"), "--no-install", "--quiet"]) == 2
+
+
+def test_train_cli_image_size_sets_the_networks_resolution(tmp_path, capsys):
+    """`--image-size HxW` reaches the network's config (the runtime model resizes to it); bad input says so."""
+    import json
+
+    from viobench.cli import main
+
+    out = tmp_path / "run"
+    base = ["train", "--model", "proposed", "--dataset", "kitti", "--root", str(MINI), "--sequences", "06",
+            "--no-install", "--quiet", "--out", str(out)]
+    assert main(base + ["--image-size", "48x160", "--max-steps", "1"]) == 0
+    meta = json.loads((out / "checkpoint.json").read_text())
+    assert (meta["config"]["image_height"], meta["config"]["image_width"]) == (48, 160)
+    assert (meta["recipe"]["image_height"], meta["recipe"]["image_width"]) == (48, 160)
+    capsys.readouterr()
+    for bad in ("48", "48x16", "ax160"):
+        assert main(base + ["--image-size", bad, "--max-steps", "1"]) == 2
+        assert "--image-size" in capsys.readouterr().err

@@ -1,6 +1,6 @@
 """Training samples: the per-frame cache gives the env's own windows, an IMU-only corruption keeps the clean
 images, the mirror augmentation is the reflection that scipy computes, the photometric one the gain-gamma
-curve, prefetching changes no batch."""
+curve, prefetching changes no batch, the speed-balanced sample draws each speed bin by its weight."""
 
 from __future__ import annotations
 
@@ -172,3 +172,55 @@ def test_batches_apply_the_photometric_spec(data):
     want = D.collate([D.photometric(data.window("06", 14), 0.8, 1.2)])["images"][0]
     np.testing.assert_array_equal(batch["images"][0], want)
     np.testing.assert_array_equal(batch["images"][1], D.collate([D.mirror(data.window("06", 15))])["images"][0])
+
+
+class _Poses:
+    """A stand-in for TrainingData: sequences with poses only (what `training_index` reads)."""
+
+    def __init__(self, speeds: dict[str, np.ndarray]):
+        self.seqs = {}
+        for name, v in speeds.items():
+            P = np.tile(np.eye(4), (len(v) + 1, 1, 1))
+            P[1:, 2, 3] = np.cumsum(v)  # straight ahead at speed v[j] over frames j -> j + 1
+            self.seqs[name] = type("S", (), {"poses": P})()
+
+    def length(self, name: str) -> int:
+        return len(self.seqs[name].poses)
+
+
+def test_window_speeds_and_weights_match_a_direct_count():
+    rng = np.random.default_rng(2)
+    v = rng.uniform(0.0, 2.0, size=60)
+    P = _Poses({"a": v}).seqs["a"].poses
+    ends = np.arange(3, 61)
+    want = [np.mean([np.linalg.norm(P[j + 1, :3, 3] - P[j, :3, 3]) for j in range(k - 3, k)]) for k in ends]
+    np.testing.assert_allclose(D.window_speeds(P, ends, 3), want, rtol=1e-12)
+    speeds = rng.uniform(0.0, 1.0, size=500)
+    np.testing.assert_array_equal(D.speed_weights(speeds, 0.0), np.ones(500))
+    w = D.speed_weights(speeds, 1.0)
+    bins = np.floor(speeds / D.SPEED_BIN).astype(int)
+    per_bin = [w[bins == b].sum() for b in np.unique(bins)]
+    np.testing.assert_allclose(per_bin, 1.0)  # balance 1: every occupied bin weighs the same
+
+
+def test_speed_balanced_index_oversamples_rare_speeds_and_is_seeded():
+    from viobench.baselines.training import Recipe
+
+    # 900 slow frames (0.6 m/frame) and 100 fast ones (2.6 m/frame); validation is the last 10 %
+    data = _Poses({"s": np.r_[np.full(450, 0.6), np.full(100, 2.6), np.full(450, 0.6)]})
+    recipe = Recipe(pairs_per_epoch=200, val_frames=None)
+
+    def fast_share(r, epoch=0):
+        idx = D.training_index(data, r, 1, epoch)
+        assert len(idx) == 200 and all(1 <= k < 900 for _, k in idx)
+        return np.mean([450 < k <= 550 for _, k in idx])
+
+    assert abs(fast_share(recipe) - 100 / 899) < 0.01  # off: evenly spaced, the split's own share
+    half, full = recipe.replace(speed_balance=0.5), recipe.replace(speed_balance=1.0)
+    want_half = 100 * 100 ** -0.5 / (100 * 100 ** -0.5 + 799 * 799 ** -0.5)
+    assert abs(fast_share(half) - want_half) < 0.01 and abs(fast_share(full) - 0.5) < 0.01
+    assert D.training_index(data, half, 1, 1) == D.training_index(data, half, 1, 1)  # seeded
+    assert D.training_index(data, half, 1, 0) != D.training_index(data, half, 1, 1)  # a new phase each epoch
+    with pytest.raises(ValueError, match="speed_balance is an exponent"):
+        Recipe(speed_balance=2.0)
+    assert "speed_balance" not in Recipe().to_dict() and half.to_dict()["speed_balance"] == 0.5

@@ -3,8 +3,8 @@ on the test split, write the ablation table). See docs/TRAINING.md.
 
     viobench train --model M [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
-                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--worlds N] [--no-install]
-                   [--quiet]
+                   [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--worlds N] [--photometric P]
+                   [--speed-balance B] [--image-size HxW] [--no-install] [--quiet]
     viobench ablation [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                       [--device auto|cpu|cuda] [--threads N] [--seeds 0,1,2] [--corruption none[,all]]
                       [--corruption-seeds 0[,1,2]] [--raw-root RAW] [--out DIR] [--train-out DIR]
@@ -37,7 +37,8 @@ def _train(args: argparse.Namespace) -> int:
                       resume=args.resume, epochs=args.epochs, train_corruption=args.train_corruption,
                       sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
                       install=not args.no_install, threads=args.threads or None, seed=args.seed,
-                      worlds=args.worlds, photometric=args.photometric)
+                      worlds=args.worlds, photometric=args.photometric, speed_balance=args.speed_balance,
+                      image_size=_image_size(args.image_size))
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -47,6 +48,19 @@ def _train(args: argparse.Namespace) -> int:
         print(f"weights: {summary['weights']}" + (f" (installed: {summary['installed']})" if summary["installed"] else ""))
     print(f"checkpoint: {summary['checkpoint']} (resume with --resume --out {summary['out']})")
     return 0
+
+
+def _image_size(text: str | None) -> tuple[int, int] | None:
+    """'HxW' -> (H, W), each at least 32 pixels; None stays None."""
+    if text is None:
+        return None
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--image-size wants HEIGHTxWIDTH in pixels (e.g. 128x416), got {text!r}")
+    h, w = (int(p) for p in parts)
+    if h < 32 or w < 32:
+        raise ValueError(f"--image-size {text}: height and width must be at least 32 pixels")
+    return h, w
 
 
 def _ablation(args: argparse.Namespace) -> int:
@@ -147,6 +161,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--photometric", type=float, default=None, metavar="P",
                    help="probability that a training window gets a random gain (0.7-1.3) and gamma (0.74-1.35), "
                         "the same on every frame of the window (default: the recipe's, 0)")
+    p.add_argument("--image-size", default=None, metavar="HxW",
+                   help="the network's input resolution, e.g. 128x416 (default: the recipe's: cpu and ablation "
+                        "96x320, paper 192x640); the runtime model reads it from the weights' config")
+    p.add_argument("--speed-balance", type=float, default=None, metavar="B",
+                   help="draw the epoch's windows with weight count^-B over 0.25 m/frame bins of their ground-truth "
+                        "speed (0 to 1: 0 keeps the split's speeds, evenly spaced; 1 makes every speed bin equally "
+                        "likely; default: the recipe's, 0)")
     p.set_defaults(func=_train)
 
     a = subparsers.add_parser("ablation", help="train the missing ablation variants (every training seed), run "
