@@ -111,7 +111,7 @@ class Recipe:
     mirror: float = 0.0  # probability that a training window is mirrored left-right (`training_data.mirror`)
     worlds: int = 1  # procedural worlds per training sequence (embedded only; > 1 adds extra rendered worlds)
     photometric: float = 0.0  # probability that a window gets a random gain and gamma (`training_data.photometric`)
-    speed_balance: float = 0.0  # 0: evenly spaced windows; > 0: weighted count(speed bin)^-b (`training_data.speed_weights`)
+    speed_balance: float = 0.0  # 0: evenly spaced windows; b > 0: weights count(speed bin)^-b (`speed_weights`)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):

@@ -1,6 +1,6 @@
-"""Training samples for the learned models: windows read through the env, the split, the epoch's index,
-batches, the speed-balanced sample, the mirror and photometric augmentations and a one-batch-ahead prefetch (docs/TRAINING.md,
-"Data and split").
+"""Training samples for the learned models: windows read through the env, the split, the epoch's index
+(evenly spaced or speed-balanced), batches, the mirror and photometric augmentations and a one-batch-ahead
+prefetch (docs/TRAINING.md, "Data and split").
 
 Windows are read exactly as a model sees them at test time (`make_kitti_env(..., reveal_ground_truth=True)`,
 native images, optionally corrupted), then resized with `resize_gray` (the runtime models' `prepare_image`).
