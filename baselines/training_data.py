@@ -19,6 +19,7 @@ import numpy as np
 from viobench.baselines.learned import resize_gray
 
 from viobench.corruptions.registry import sequence_id
+from viobench.kitti_metrics import trajectory_distances
 
 # IMU frame x forward, y left, z up: mirroring left-right negates a_y, and the axial gyro's w_x and w_z
 IMU_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0], np.float32)
@@ -161,7 +162,7 @@ def training_index(data: TrainingData, recipe, seq_len: int, epoch: int = 0) -> 
     if total == 0:
         raise ValueError("no training pairs: the sequences are too short for the validation split")
     windows = None if recipe.pairs_per_epoch is None else max(1, math.ceil(recipe.pairs_per_epoch / seq_len))
-    if windows is not None and windows < total and getattr(recipe, "speed_balance", 0.0):
+    if windows is not None and windows < total and recipe.speed_balance:
         return _balanced_index(data, pools, windows, recipe, seq_len, epoch)
     out: list[tuple[str, int]] = []
     for n, pool in pools.items():
@@ -180,8 +181,7 @@ def training_index(data: TrainingData, recipe, seq_len: int, epoch: int = 0) -> 
 
 def window_speeds(poses: np.ndarray, ends: np.ndarray, seq_len: int) -> np.ndarray:
     """Each window's mean ground-truth speed, m per frame interval, over its `seq_len` intervals."""
-    step = np.linalg.norm(np.diff(np.asarray(poses)[:, :3, 3], axis=0), axis=1)  # step[j]: frames j -> j + 1
-    csum = np.concatenate([[0.0], np.cumsum(step)])
+    csum = trajectory_distances(np.asarray(poses))  # path length at each frame
     ends = np.asarray(ends, dtype=int)
     return (csum[ends] - csum[ends - seq_len]) / seq_len
 
