@@ -9,7 +9,8 @@ stochastic clone: `predict` overwrites them, so their prior covariance comes fro
 g and the biases), or with `predict(..., compose=True)` the motion since an earlier frame, the anchor
 (`predict` composes the interval onto them: T_i_anchor_i_cur, for a measurement that spans frames that
 had none, as `ukf-vio`'s after omitted frames); v: velocity; g: gravity (renormalised to 9.81 m/s^2);
-b_g, b_a: gyro / accel biases.
+b_g, b_a: gyro / accel biases. With `ScaleState` (off by default) a 19th state s follows: the measurement's
+translation is exp(s) x the state's (a learned model's speed bias); `output` reports the state's motion.
 
 predict (process model f): integrate the observation's IMU window (`viobench.baselines.inertial`, masked
 samples skipped) from v, g with the biases removed; with no valid sample in the window the last valid
@@ -55,6 +56,7 @@ from viobench.ukf_ops import RotationStateOps
 
 N = 18
 DP, DR, V, G, BG, BA = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18))
+S = 18  # the log scale of the measured translation, in the 19-d state with `ScaleState`
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,24 @@ class Stationarity:
     sigma_rot: float = 5e-4  # rad, the zero rotation's
 
 
+@dataclass(frozen=True)
+class ScaleState:
+    """A 19th state, s: the measurement's translation is exp(s) x the state's (a learned model's speed bias).
+
+    s starts at 0 with `prior_std` and walks with `walk` (1/sqrt(s)); it is observable through the
+    accelerometer while the speed changes, when the IMU's velocity change and the measured one differ by the
+    factor exp(s). The reported estimate is the state's motion, not the measured (scaled) one."""
+
+    prior_std: float = 0.1
+    walk: float = 0.003
+
+    def __post_init__(self):
+        for name in ("prior_std", "walk"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"ScaleState.{name} must be a finite number >= 0, got {v!r}")
+
+
 def stationary(acc: np.ndarray, gyro: np.ndarray, rule: Stationarity = Stationarity()) -> bool:
     """Whether these IMU samples (M, 3) each look like a vehicle standing still."""
     if len(acc) < rule.min_samples or len(gyro) < rule.min_samples:
@@ -96,7 +116,11 @@ class ImuStateFilter:
 
     def __init__(self, frames: CameraImuFrames, points: SigmaPoints, noise: ImuNoise = ImuNoise(),
                  name: str = "IMU-state", time_offset: float = 0.0, stationarity: Stationarity = Stationarity(),
-                 vectorized: bool = True):
+                 vectorized: bool = True, scale: ScaleState | None = None):
+        self.scale = scale
+        self.n = N + (scale is not None)
+        if points.n != self.n:
+            raise ValueError(f"the {self.n}-d IMU state needs {self.n}-d sigma points, got {points.n}")
         if not np.isfinite(time_offset) or abs(time_offset) > 1.0:
             raise ValueError(f"imu time offset must be a finite number of seconds within [-1, 1], got {time_offset!r}")
         self.frames, self.points, self.noise, self.name = frames, points, noise, name
@@ -125,9 +149,10 @@ class ImuStateFilter:
         out[G] = GRAVITY * g1 / max(np.linalg.norm(g1), 1e-6)
         return out
 
-    def _hx(self, x):
+    def _hx(self, x, measured: bool = True):
         T = self.frames.T_ci @ make_pose(so3_exp(x[DR]), x[DP]) @ self.frames.T_ic
-        return np.concatenate([T[:3, 3], so3_log(T[:3, :3])])
+        t = T[:3, 3] * np.exp(x[S]) if measured and self.scale is not None else T[:3, 3]
+        return np.concatenate([t, so3_log(T[:3, :3])])
 
     # The filter's models over all sigma points at once (rows): the same floating-point operations as
     # `_fx` / `_hx` on each row, 5-6x faster (`benchmarks/bench_imu_filter.py`); `tests/test_inertial_batch.py`
@@ -147,29 +172,34 @@ class ImuStateFilter:
         out[:, G] = GRAVITY * g1 / np.maximum(norm, 1e-6)[:, None]
         return out
 
-    def _hx_batch(self, X):
+    def _hx_batch(self, X, measured: bool = True):
         T = self.frames.T_ci @ make_pose(so3_exp_batch(X[:, DR]), X[:, DP]) @ self.frames.T_ic
-        return np.concatenate([T[:, :3, 3], so3_log_batch(T[:, :3, :3])], axis=1)
+        t = T[:, :3, 3] * np.exp(X[:, S])[:, None] if measured and self.scale is not None else T[:, :3, 3]
+        return np.concatenate([t, so3_log_batch(T[:, :3, :3])], axis=1)
 
     def _Q(self, dt: float, scale: float) -> np.ndarray:
         n = self.noise
-        q = np.zeros(N)
+        q = np.zeros(self.n)
         q[DP] = (0.5 * n.acc_noise * dt ** 1.5) ** 2 * scale + 1e-6
         q[DR] = n.gyro_noise ** 2 * dt * scale + 1e-8
         q[V] = n.acc_noise ** 2 * dt * scale
         q[G] = n.gravity_walk ** 2 * dt
         q[BG] = n.gyro_bias_walk ** 2 * dt
         q[BA] = n.acc_bias_walk ** 2 * dt
+        if self.scale is not None:
+            q[S] = self.scale.walk ** 2 * dt
         return np.diag(q)
 
     def _init_filter(self, acc):
-        x0 = np.zeros(N)
+        x0 = np.zeros(self.n)
         x0[G] = gravity_from_accel(acc) if acc is not None and len(acc) else np.array([0.0, 0.0, -GRAVITY])
-        p0 = np.zeros(N)
+        p0 = np.zeros(self.n)
         p0[DP], p0[DR], p0[V], p0[G] = 1e-4, 1e-6, 15.0 ** 2, 0.05 ** 2
         p0[BG], p0[BA] = 0.002 ** 2, 0.1 ** 2
+        if self.scale is not None:
+            p0[S] = self.scale.prior_std ** 2
         fx, hx = (self._fx_batch, self._hx_batch) if self.vectorized else (self._fx, self._hx)
-        self.ukf = UnscentedKalmanFilter(N, 6, fx, hx, self.points, x0, np.diag(p0), self._Q(0.1, 1.0),
+        self.ukf = UnscentedKalmanFilter(self.n, 6, fx, hx, self.points, x0, np.diag(p0), self._Q(0.1, 1.0),
                                          np.eye(6) * 1e-2, residual_z=self.zops.residual, mean_z=self.zops.mean,
                                          vectorized=self.vectorized)
 
@@ -198,13 +228,14 @@ class ImuStateFilter:
                 segs = [(dt, self.last_sample[0], self.last_sample[1])]
         self.ukf.predict(segs, Q=self._Q(dt, scale), compose=bool(compose))
 
-    def output(self, since: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def output(self, since: np.ndarray | None = None, measured: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The camera-0 relative pose of the current state and its unscented covariance.
 
         `since`: a fixed camera-0 pose T_anchor_prev (what was already output since the anchor); the
-        output is then inv(since) T_anchor_cur, the motion over the last frame interval."""
+        output is then inv(since) T_anchor_cur, the motion over the last frame interval. `measured`: the
+        predicted measurement instead (with `ScaleState`, its translation x exp(s))."""
         sig = self.points.sigma_points(self.ukf.x, self.ukf.P, what=f"{self.name} output")
-        Z = self._hx_batch(sig) if self.vectorized else np.array([self._hx(s) for s in sig])
+        Z = self._hx_batch(sig, measured) if self.vectorized else np.array([self._hx(s, measured) for s in sig])
         if since is not None:
             T0 = invert(np.asarray(since, dtype=float))
             Z = pose_to_vec(T0 @ vec_to_pose(Z))

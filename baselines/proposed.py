@@ -70,7 +70,10 @@ class ProposedVio:
     oversubscribe the cores; 0 leaves torch's setting), `train_seed` (None: the shipped or installed weights;
     K: the ablation's run of training seed K, `<model>.seed<K>.pt`), `zupt` (with "imu", also measure zero
     motion when the IMU window is stationary, `ImuStateFilter.zero_motion_update`; "branch" ignores it; on
-    in the registry's defaults for the IMU variants, off when constructed directly)."""
+    in the registry's defaults for the IMU variants, off when constructed directly), `scale_state` (with
+    "imu", a 19th state: the log scale of the network's translation, `ImuStateFilter`'s `ScaleState`, prior
+    std `scale_prior_std` 0.1 and walk `scale_walk` 0.003/sqrt(s); off: measured not to help, see
+    docs/models/proposed.md)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
@@ -80,8 +83,9 @@ class ProposedVio:
                  gyro_bias_walk: float = 1e-5, gravity_walk: float = 0.01, dropout_q_scale: float = 25.0,
                  imu_time_offset: float = IMU_TIME_OFFSET, alpha: float = 1e-3, beta: float = 2.0,
                  gamma: float = 1.0, device: str = "cpu",
-                 threads: int | None = 1, train_seed: int | None = None, zupt: bool = False):
-        from viobench.baselines.imu_state import ImuNoise
+                 threads: int | None = 1, train_seed: int | None = None, zupt: bool = False,
+                 scale_state: bool = False, scale_prior_std: float = 0.1, scale_walk: float = 0.003):
+        from viobench.baselines.imu_state import ImuNoise, ScaleState
 
         if model not in PROPOSED_MODELS:
             raise ValueError(f"unknown proposed variant {model!r}; one of {sorted(PROPOSED_MODELS)}")
@@ -96,6 +100,7 @@ class ProposedVio:
             raise ValueError(f"{model} ignores the IMU, so its filter cannot be process='imu'; use 'branch'")
         # the zero-motion update pins the IMU state's velocity: the per-frame filter has none, so it ignores it
         self.process, self.zupt = process, bool(zupt) and process == "imu"
+        self.scale = ScaleState(float(scale_prior_std), float(scale_walk)) if scale_state and process == "imu" else None
         self.imu_time_offset = float(imu_time_offset)
         self.gate = None if gate is None else float(gate)
         self.noise = ImuNoise(float(acc_noise), float(gyro_noise), float(acc_bias_walk), float(gyro_bias_walk),
@@ -146,8 +151,9 @@ class ProposedVio:
             except ValueError as e:
                 raise ValueError(f"{e}; or run it with --config process=branch (the per-frame filter, which needs "
                                  "no calibration)") from None
-            self.filter = ImuStateFilter(frames, SigmaPoints(N, self.alpha, self.beta, self.gamma), self.noise,
-                                         self.model_name, time_offset=self.imu_time_offset)
+            n = N + (self.scale is not None)
+            self.filter = ImuStateFilter(frames, SigmaPoints(n, self.alpha, self.beta, self.gamma), self.noise,
+                                         self.model_name, time_offset=self.imu_time_offset, scale=self.scale)
         else:
             self.ops = RotationStateOps(6, rotvec_blocks=[3])
             self.points = SigmaPoints(6, self.alpha, self.beta, self.gamma)
@@ -266,7 +272,7 @@ class ProposedVio:
                 self.n_predict_only += 1
             else:
                 R = np.diag(fused[1] * self.r_scale)
-                if self.gate is not None and f.mahalanobis2(fused[0], R, zp, Pz) > self.gate:
+                if self.gate is not None and f.mahalanobis2(fused[0], R, *f.output(measured=True)) > self.gate:
                     f.skip()
                     self.n_gated += 1
                 else:
@@ -288,6 +294,10 @@ class ProposedVio:
             d["imu_windows_empty"] = self.filter.n_no_imu
             if self.zupt:
                 d["zero_motion_updates"] = self.filter.n_zero_motion
+            if self.scale is not None:
+                from viobench.baselines.imu_state import S
+
+                d["scale_final"] = float(np.exp(self.filter.ukf.x[S]))  # the measured translation / the state's
         else:
             d["constant_velocity_predictions"] = self.n_cv_predict
         return d

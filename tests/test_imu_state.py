@@ -3,10 +3,12 @@ and the zero-motion update at a stop."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from viobench.baselines.imu_state import DP, DR, G, N, V, ImuStateFilter, Stationarity, stationary
+from viobench.baselines.imu_state import DP, DR, G, N, S, V, ImuStateFilter, ScaleState, Stationarity, stationary
 from viobench.baselines.inertial import CameraImuFrames
 from viobench.data import cache, embedded
 from viobench.ukf import SigmaPoints
@@ -153,3 +155,53 @@ def test_a_composed_clone_is_the_motion_since_the_anchor_and_output_since_gives_
     assert np.all(np.linalg.eigvalsh(Pz) > 0)
     f.predict(_circle_window(1.3, 1.4), 1.3, 1.4)  # not composed: the clone is this interval alone
     np.testing.assert_allclose(f.output()[0], pose_to_vec(_circle_pose(0.1)), atol=1e-3)
+
+
+def _scaled_drive(k: float, acc_noise: float, scale: ScaleState | None, n: int = 200):
+    """A straight drive whose speed swings 5-11 m/s, a noiseless IMU, and a pose measurement whose translation
+    is k x the true one (a learned model's speed bias): the filter and the true displacements."""
+    from viobench.baselines.imu_state import ImuNoise
+
+    f = ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N + (scale is not None), 1e-3, 2.0, 1.0),
+                       ImuNoise(acc_noise=acc_noise), scale=scale)
+    rng = np.random.default_rng(0)
+    dt, true = 0.1, []
+    for i in range(n):
+        t0, t1 = i * dt, (i + 1) * dt
+        stamps = np.linspace(t0, t1, 11)
+        imu = np.zeros((11, 6))
+        imu[:, 0], imu[:, 2] = 1.5 * np.sin(0.5 * stamps), 9.81  # a(t) = 1.5 sin(t / 2): v(t) = 8 - 3 cos(t / 2)
+        f.predict({"imu_t": stamps, "imu": imu, "imu_mask": np.ones(11)}, t0, t1)
+        d = 8.0 * dt - 6.0 * (np.sin(0.5 * t1) - np.sin(0.5 * t0))  # the integral of v over [t0, t1]
+        true.append(d)
+        z = np.zeros(6)
+        z[:3] = [k * d, 0.0, 0.0] + rng.normal(0.0, 0.02, 3)
+        f.update(z, np.diag([0.02 ** 2] * 3 + [1e-6] * 3))
+    return f, np.array(true)
+
+
+def test_scale_state_learns_a_measurement_scale_from_the_accelerometer():
+    f, true = _scaled_drive(1.1, acc_noise=0.02, scale=ScaleState(prior_std=0.3, walk=0.0))
+    assert f.ukf.x[S] == pytest.approx(math.log(1.1), abs=0.015)  # from 0, prior std 0.3
+    assert math.sqrt(f.ukf.P[S, S]) < 0.015
+    out = f.output()[0][0]  # the state's motion, not the scaled measurement
+    assert out == pytest.approx(true[-1], rel=0.015)
+    assert f.output(measured=True)[0][0] == pytest.approx(math.exp(f.ukf.x[S]) * out, rel=5e-3)
+    plain, _ = _scaled_drive(1.1, acc_noise=0.02, scale=None)  # the 18-d state follows the measurement instead
+    assert plain.output()[0][0] == pytest.approx(1.1 * true[-1], rel=0.03)
+
+
+def test_scale_state_cannot_see_the_scale_through_a_noisy_accelerometer():
+    """With the noise density `proposed` needs (0.5), the velocity's random walk hides a 10 % scale: the estimate
+    ends further from it than the prior mean 0 is, and stays uncertain."""
+    f, _ = _scaled_drive(1.1, acc_noise=0.5, scale=ScaleState(prior_std=0.3, walk=0.0))
+    assert abs(f.ukf.x[S] - math.log(1.1)) > math.log(1.1) and math.sqrt(f.ukf.P[S, S]) > 0.03
+
+
+def test_scale_state_is_checked():
+    with pytest.raises(ValueError, match="prior_std"):
+        ScaleState(prior_std=-1.0)
+    with pytest.raises(ValueError, match="walk"):
+        ScaleState(walk=float("nan"))
+    with pytest.raises(ValueError, match="19-d"):
+        ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N, 1e-3, 2.0, 1.0), scale=ScaleState())

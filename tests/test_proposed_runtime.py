@@ -80,6 +80,17 @@ def test_imu_process_is_the_default_and_has_memory(weights):
     assert not np.allclose(est[-1], model.last["fused"][0], atol=1e-6)  # filtered, not the network's pose
 
 
+def test_scale_state_is_a_19th_state_reported_in_the_diagnostics(weights):
+    cfg = {"weights": str(weights["proposed"]), "mc_samples": 2}
+    base, model = _episode("proposed", cfg, stop=6)
+    assert model.filter.n == 18 and "scale_final" not in model.diagnostics()
+    scaled, model = _episode("proposed", {**cfg, "scale_state": True, "scale_prior_std": 0.2}, stop=6)
+    assert model.filter.n == 19 and model.filter.ukf.P[18, 18] == pytest.approx(0.2 ** 2, rel=0.01)  # its prior
+    assert model.diagnostics()["scale_final"] == pytest.approx(np.exp(model.filter.ukf.x[18]))
+    assert np.isfinite(scaled.estimated_relative()).all()
+    assert not np.allclose(scaled.estimated_relative(), base.estimated_relative())
+
+
 def test_imu_process_needs_the_calibration(weights):
     with pytest.raises(ValueError, match="T_cam0_imu"):
         _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2}, stop=3, raw=False)
