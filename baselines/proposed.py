@@ -73,7 +73,7 @@ class ProposedVio:
     in the registry's defaults for the IMU variants, off when constructed directly), `scale_state` (with
     "imu", a 19th state: the log scale of the network's translation, `ImuStateFilter`'s `ScaleState`, prior
     std `scale_prior_std` 0.1 and walk `scale_walk` 0.003/sqrt(s); off: measured not to help, see
-    docs/models/proposed.md)."""
+    docs/models/proposed.md), `epistemic_scale` (1.0: R = (aleatoric + k x epistemic variance) x r_scale)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
                  process: str | None = None, q_scale: float = 1.0, r_scale: float | None = None,
@@ -84,7 +84,8 @@ class ProposedVio:
                  imu_time_offset: float = IMU_TIME_OFFSET, alpha: float = 1e-3, beta: float = 2.0,
                  gamma: float = 1.0, device: str = "cpu",
                  threads: int | None = 1, train_seed: int | None = None, zupt: bool = False,
-                 scale_state: bool = False, scale_prior_std: float = 0.1, scale_walk: float = 0.003):
+                 scale_state: bool = False, scale_prior_std: float = 0.1, scale_walk: float = 0.003,
+                 epistemic_scale: float = 1.0):
         from viobench.baselines.imu_state import ImuNoise, ScaleState
 
         if model not in PROPOSED_MODELS:
@@ -112,6 +113,9 @@ class ProposedVio:
         if r_scale is None:
             r_scale = IMU_R_SCALE if process == "imu" else 1.0
         self.q_scale, self.r_scale = float(q_scale), float(r_scale)
+        if not (np.isfinite(epistemic_scale) and epistemic_scale >= 0):
+            raise ValueError(f"epistemic_scale must be a finite number >= 0, got {epistemic_scale!r}")
+        self.epistemic_scale = float(epistemic_scale)
         self.cv_q = np.array([float(cv_q_trans) ** 2] * 3 + [float(cv_q_rot) ** 2] * 3)
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
         self.device, self.threads = device, threads
@@ -228,6 +232,12 @@ class ProposedVio:
                 net.eval()
         return fused, inertial
 
+    def _R(self, est: tuple) -> np.ndarray:
+        """The measurement covariance of a network estimate (mean, var, epistemic var): (var + (k - 1) x
+        epistemic) x `r_scale`, k = `epistemic_scale`."""
+        var = est[1] + (self.epistemic_scale - 1.0) * est[2]
+        return np.diag(np.maximum(var, 1e-12) * self.r_scale)
+
     # ----------------------------------------------------------------- step
     def step(self, obs: dict) -> Estimate:
         valid = int(obs.get("image_valid", 1)) == 1
@@ -250,7 +260,7 @@ class ProposedVio:
             self.n_cv_predict += 1
         self.ukf.predict(u, Q=Q)
         if fused is not None:
-            self.ukf.update(fused[0], R=np.diag(fused[1] * self.r_scale))
+            self.ukf.update(fused[0], R=self._R(fused))
             self.n_updates += 1
         else:
             self.ukf.update(None)
@@ -271,7 +281,7 @@ class ProposedVio:
                 f.skip()
                 self.n_predict_only += 1
             else:
-                R = np.diag(fused[1] * self.r_scale)
+                R = self._R(fused)
                 if self.gate is not None and f.mahalanobis2(fused[0], R, *f.output(measured=True)) > self.gate:
                     f.skip()
                     self.n_gated += 1

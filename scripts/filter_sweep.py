@@ -107,6 +107,8 @@ def run_one(job: tuple) -> dict:
                 tmp = model.path.with_suffix(".tmp")
                 tmp.write_bytes(pickle.dumps(model.store))
                 tmp.replace(model.path)
+            if not rec.ok:
+                print(f"{Path(weights).stem} {seq} {c} {json.dumps(setting)}: {rec.status['reason']}", flush=True)
             rows[(c, seq)] = None if not rec.ok else [rec.metrics[k] for k in FIGURES]
             if rec.ok and model.scale is not None:
                 rows[(c, seq)].append(float(model.diagnostics()["scale_final"]))

@@ -91,6 +91,18 @@ def test_scale_state_is_a_19th_state_reported_in_the_diagnostics(weights):
     assert not np.allclose(scaled.estimated_relative(), base.estimated_relative())
 
 
+def test_epistemic_scale_weights_the_mc_dropout_variance_in_r(weights):
+    from viobench.baselines.proposed import ProposedVio
+
+    est = (np.zeros(6), np.array([4.0, 4.0, 4.0, 1.0, 1.0, 1.0]), np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5]))
+    plain = ProposedVio(weights=str(weights["proposed"]))
+    np.testing.assert_allclose(np.diag(plain._R(est)), est[1] * 8.0)  # (aleatoric + epistemic) x r_scale 8
+    heavy = ProposedVio(weights=str(weights["proposed"]), epistemic_scale=3.0, r_scale=2.0)
+    np.testing.assert_allclose(np.diag(heavy._R(est)), (est[1] + 2.0 * est[2]) * 2.0)
+    with pytest.raises(ValueError, match="epistemic_scale"):
+        ProposedVio(weights=str(weights["proposed"]), epistemic_scale=-1.0)
+
+
 def test_imu_process_needs_the_calibration(weights):
     with pytest.raises(ValueError, match="T_cam0_imu"):
         _episode("proposed", {"weights": str(weights["proposed"]), "mc_samples": 2}, stop=3, raw=False)
