@@ -75,7 +75,7 @@ def run_one(job: tuple) -> dict:
                     return None, None
                 z = pose_to_vec(invert(self.poses[self.index - 1]) @ self.poses[self.index])
                 z[:3] = z[:3] * oracle + self.rng.normal(0.0, 0.02, 3)
-                return (z, np.r_[[0.02 ** 2] * 3, [1e-6] * 3], None), None
+                return (z, np.r_[[0.02 ** 2] * 3, [1e-6] * 3], np.zeros(6)), None
             key = (self.index, pair is None, bool(inertial_branch))
             if key not in self.store:
                 self.store[key] = super()._network(pair, imu, mask, inertial_branch)
@@ -97,7 +97,9 @@ def run_one(job: tuple) -> dict:
                               model_config={"weights": weights})[0]
             made = {}
 
-            def factory(path=folder / f"{seq}_{c}_{frames}.pkl", poses=poses):
+            mc = f"_mc{setting['mc_samples']}" if "mc_samples" in setting else ""  # other samples, other outputs
+
+            def factory(path=folder / f"{seq}_{c}_{frames}{mc}.pkl", poses=poses):
                 made["model"] = Stored(path, poses, **config)
                 return made["model"]
 
@@ -109,9 +111,10 @@ def run_one(job: tuple) -> dict:
                 tmp.replace(model.path)
             if not rec.ok:
                 print(f"{Path(weights).stem} {seq} {c} {json.dumps(setting)}: {rec.status['reason']}", flush=True)
-            rows[(c, seq)] = None if not rec.ok else [rec.metrics[k] for k in FIGURES]
+            key = (c, seq, frames)  # a sequence may appear with several frame ranges
+            rows[key] = None if not rec.ok else [rec.metrics[k] for k in FIGURES]
             if rec.ok and model.scale is not None:
-                rows[(c, seq)].append(float(model.diagnostics()["scale_final"]))
+                rows[key].append(float(model.diagnostics()["scale_final"]))
     return rows
 
 
@@ -146,7 +149,7 @@ def main() -> None:
             rows = results[i * len(weights) + j]
             line = f"  {Path(w).stem}"
             for c in corruptions:
-                got = [rows[(c, q)] for q, _ in cells]
+                got = [rows[(c, q, f)] for q, f in cells]
                 if any(g is None for g in got):
                     line += f" | {c} FAILED"
                     continue
