@@ -90,7 +90,7 @@ class Stationarity:
 class ScaleState:
     """A 19th state, s: the measurement's translation is exp(s) x the state's (a learned model's speed bias).
 
-    s starts at 0 with `prior_std` and walks with `walk` (1/sqrt(s)); it is observable through the
+    s starts at 0 with `prior_std` and walks with `walk` (per square root of a second); it is observable through the
     accelerometer while the speed changes, when the IMU's velocity change and the measured one differ by the
     factor exp(s). The reported estimate is the state's motion, not the measured (scaled) one."""
 
@@ -102,6 +102,11 @@ class ScaleState:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"ScaleState.{name} must be a finite number >= 0, got {v!r}")
+
+
+def state_size(scale: ScaleState | None) -> int:
+    """The filter's state dimension: 18, or 19 with a scale state (its sigma points must match)."""
+    return N + (scale is not None)
 
 
 def stationary(acc: np.ndarray, gyro: np.ndarray, rule: Stationarity = Stationarity()) -> bool:
@@ -118,7 +123,7 @@ class ImuStateFilter:
                  name: str = "IMU-state", time_offset: float = 0.0, stationarity: Stationarity = Stationarity(),
                  vectorized: bool = True, scale: ScaleState | None = None):
         self.scale = scale
-        self.n = N + (scale is not None)
+        self.n = state_size(scale)
         if points.n != self.n:
             raise ValueError(f"the {self.n}-d IMU state needs {self.n}-d sigma points, got {points.n}")
         if not np.isfinite(time_offset) or abs(time_offset) > 1.0:

@@ -72,7 +72,7 @@ class ProposedVio:
     motion when the IMU window is stationary, `ImuStateFilter.zero_motion_update`; "branch" ignores it; on
     in the registry's defaults for the IMU variants, off when constructed directly), `scale_state` (with
     "imu", a 19th state: the log scale of the network's translation, `ImuStateFilter`'s `ScaleState`, prior
-    std `scale_prior_std` 0.1 and walk `scale_walk` 0.003/sqrt(s); off: measured not to help, see
+    std `scale_prior_std` 0.1 and walk `scale_walk` 0.003 per square root of a second; off: measured not to help, see
     docs/models/proposed.md), `epistemic_scale` (1.0: R = (aleatoric + k x epistemic variance) x r_scale)."""
 
     def __init__(self, model: str = "proposed", weights: str | None = None, mc_samples: int | None = None,
@@ -147,7 +147,7 @@ class ProposedVio:
         torch.manual_seed(int(seed))  # dropout masks: reproducible per episode seed
         self.filter = self.ukf = None
         if self.process == "imu":
-            from viobench.baselines.imu_state import N, ImuStateFilter
+            from viobench.baselines.imu_state import ImuStateFilter, state_size
             from viobench.baselines.inertial import require_calibration
 
             try:
@@ -155,8 +155,8 @@ class ProposedVio:
             except ValueError as e:
                 raise ValueError(f"{e}; or run it with --config process=branch (the per-frame filter, which needs "
                                  "no calibration)") from None
-            n = N + (self.scale is not None)
-            self.filter = ImuStateFilter(frames, SigmaPoints(n, self.alpha, self.beta, self.gamma), self.noise,
+            points = SigmaPoints(state_size(self.scale), self.alpha, self.beta, self.gamma)
+            self.filter = ImuStateFilter(frames, points, self.noise,
                                          self.model_name, time_offset=self.imu_time_offset, scale=self.scale)
         else:
             self.ops = RotationStateOps(6, rotvec_blocks=[3])

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from viobench.baselines.imu_state import DP, DR, G, N, S, V, ImuStateFilter, ScaleState, Stationarity, stationary
+from viobench.baselines.imu_state import (DP, DR, G, N, S, V, ImuStateFilter, ScaleState, Stationarity, state_size,
+                                         stationary)
 from viobench.baselines.inertial import CameraImuFrames
 from viobench.data import cache, embedded
 from viobench.ukf import SigmaPoints
@@ -162,7 +163,7 @@ def _scaled_drive(k: float, acc_noise: float, scale: ScaleState | None, n: int =
     is k x the true one (a learned model's speed bias): the filter and the true displacements."""
     from viobench.baselines.imu_state import ImuNoise
 
-    f = ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(N + (scale is not None), 1e-3, 2.0, 1.0),
+    f = ImuStateFilter(CameraImuFrames(np.eye(4)), SigmaPoints(state_size(scale), 1e-3, 2.0, 1.0),
                        ImuNoise(acc_noise=acc_noise), scale=scale)
     rng = np.random.default_rng(0)
     dt, true = 0.1, []
