@@ -148,9 +148,9 @@ RECIPES = {
     # the CPU recipe: 10 x 7200 pairs (4500 steps of 16) at 96 x 320 from 2 worlds per training sequence,
     # < 1 h on one core (docs/TRAINING.md)
     "cpu": Recipe(epochs=10, pairs_per_epoch=7200, mirror=0.5, worlds=2),
-    # the ablation recipe (Table 3 variants x 3 training seeds): 5 x 3200 pairs (1000 steps), ~11 min a run
-    # on one core beside a second run (docs/TRAINING.md)
-    "ablation": Recipe(name="ablation", epochs=5, pairs_per_epoch=3200, mirror=0.5),
+    # the ablation recipe (Table 3 variants x 3 training seeds): 5 x 3200 pairs (1000 steps) from 2 worlds, as
+    # the cpu recipe; ~8 min a run on one core beside a second run (docs/TRAINING.md)
+    "ablation": Recipe(name="ablation", epochs=5, pairs_per_epoch=3200, mirror=0.5, worlds=2),
     # paper scale, for a GPU: every pair every epoch, the paper's added-noise training, native-ish size
     "paper": Recipe(name="paper", epochs=60, batch_size=32, lr=1e-4, pairs_per_epoch=None, val_frames=None,
                     train_corruption="none,imu_noise,blur,occlusion,frame_omission,imu_dropout",

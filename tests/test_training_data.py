@@ -110,7 +110,8 @@ def test_extra_worlds_are_refused_where_they_do_not_exist():
     with pytest.raises(ValueError, match="worlds must be an integer >= 1"):
         Recipe(worlds=0)
     assert "worlds" not in Recipe().to_dict()  # the default leaves old sidecars matching
-    assert RECIPES["cpu"].to_dict()["worlds"] == 2 and "worlds" not in RECIPES["ablation"].to_dict()
+    assert RECIPES["cpu"].to_dict()["worlds"] == RECIPES["ablation"].to_dict()["worlds"] == 2
+    assert "worlds" not in RECIPES["paper"].to_dict()
 
 
 @pytest.mark.slow

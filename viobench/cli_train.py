@@ -119,7 +119,7 @@ def _add_shared(p: argparse.ArgumentParser, training: str, recipe: str = "cpu") 
     """The options `train` and `ablation` share; `training` says what they train (help text)."""
     p.add_argument("--recipe", choices=_recipe_choices(), default=recipe,
                    help=f"recipe for {training} (default {recipe}): cpu (reduced resolution and frame subsample, "
-                        "< 1 h on a 2-core CPU), ablation (shorter, ~12 min a run on one core: the ablation's runs) "
+                        "< 1 h on a 2-core CPU), ablation (shorter, ~8 min a run on one core: the ablation's runs) "
                         "or paper (GPU scale)")
     p.add_argument("--epochs", type=int, default=None, help="override the recipe's epoch count")
     p.add_argument("--dataset", choices=["embedded", "kitti"], default="embedded",
@@ -154,8 +154,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-install", action="store_true",
                    help="do not copy the final weights into the weights directory")
     p.add_argument("--worlds", type=int, default=None,
-                   help="procedural worlds per training sequence (embedded only; default: the recipe's: cpu 2, "
-                        "ablation and paper 1): N > 1 also trains on N-1 extra renders of the training poses "
+                   help="procedural worlds per training sequence (embedded only; default: the recipe's: cpu and "
+                        "ablation 2, paper 1): N > 1 also trains on N-1 extra renders of the training poses "
                         "(camera 0, rendered on first use, `viobench data prepare --split train --world K`); "
                         "validation stays on world 0")
     p.add_argument("--photometric", type=float, default=None, metavar="P",
