@@ -89,7 +89,9 @@ class Recipe:
     so every model sees the same number of pairs); None = every window every epoch. The subsample is
     evenly spaced over each sequence (shares by length); `resample` shifts it by a seeded random phase
     each epoch, so successive epochs see different frames. `keep`: "best" ships the epoch with the lowest
-    mean validation RPE-trans, "last" the final epoch."""
+    mean validation RPE-trans, "last" the final epoch. `ema`: 0 validates and ships the trained weights; a
+    decay d in (0, 1) validates and ships their exponential moving average over the optimiser steps
+    (`torch.optim.swa_utils.AveragedModel`, BatchNorm statistics averaged too), W <- d W + (1 - d) W_step."""
 
     name: str = "cpu"
     epochs: int = 8
@@ -112,6 +114,7 @@ class Recipe:
     worlds: int = 1  # procedural worlds per training sequence (embedded only; > 1 adds extra rendered worlds)
     photometric: float = 0.0  # probability that a window gets a random gain and gamma (`training_data.photometric`)
     speed_balance: float = 0.0  # 0: evenly spaced windows; b > 0: weights count(speed bin)^-b (`speed_weights`)
+    ema: float = 0.0  # 0: no weight average; d in (0, 1): validate and ship the EMA of the weights (decay d)
     sequences: tuple[str, ...] = ("00", "01", "02", "05", "06", "08", "09")
 
     def __post_init__(self):
@@ -123,6 +126,8 @@ class Recipe:
             raise ValueError(f"recipe photometric is a probability in [0, 1], got {self.photometric!r}")
         if not 0.0 <= self.speed_balance <= 1.0:
             raise ValueError(f"recipe speed_balance is an exponent in [0, 1], got {self.speed_balance!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"recipe ema is a decay in [0, 1) (0: off), got {self.ema!r}")
         if not isinstance(self.worlds, int) or self.worlds < 1:
             raise ValueError(f"recipe worlds must be an integer >= 1, got {self.worlds!r}")
 
@@ -141,6 +146,8 @@ class Recipe:
             del d["photometric"]
         if not d["speed_balance"]:  # likewise
             del d["speed_balance"]
+        if not d["ema"]:  # likewise
+            del d["ema"]
         return d
 
 
@@ -245,6 +252,22 @@ def validate(adapter: _Adapter, data: TrainingData, recipe: Recipe, device, batc
 
 
 # ===================================================================== the loop
+def _weight_average(net, decay: float):
+    """torch's EMA of `net`'s parameters and buffers with this decay, or None for decay 0."""
+    if not decay:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
+def _sync_temperature(averaged_net, net) -> None:
+    """Give the averaged network the trained one's gate temperature (a schedule, not a weight to average)."""
+    tau = getattr(net, "temperature", None)
+    if tau is not None:
+        averaged_net.set_temperature(tau)
+
+
 def resolve_device(device: str = "auto") -> str:
     import torch
 
@@ -275,7 +298,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
           sequences: list[str] | None = None, progress: bool = True, install: bool = True,
           threads: int | None = 1, seed: int | None = None, prefetch: bool = True, worlds: int | None = None,
           photometric: float | None = None, speed_balance: float | None = None,
-          image_size: tuple[int, int] | None = None) -> dict:
+          image_size: tuple[int, int] | None = None, ema: float | None = None) -> dict:
     """Train `model` with `recipe`; returns a summary (paths, history). See the module docstring.
 
     `sequences` replaces the recipe's training sequences (e.g. the ones a KITTI root holds).
@@ -284,7 +307,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     `prefetch` builds each batch in a background thread while the previous one trains (same batches).
     `worlds` replaces the recipe's number of procedural worlds per training sequence, `photometric` its
     probability of the photometric augmentation, `speed_balance` its speed-balancing exponent, `image_size`
-    (height, width) its input resolution."""
+    (height, width) its input resolution, `ema` its weight-average decay (0: off)."""
     import torch
     from tqdm import tqdm
 
@@ -296,7 +319,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     if dataset != "embedded" and worlds is None and recipe.worlds > 1:
         worlds = 1  # a KITTI root has one world: the recipe's extra rendered worlds do not exist there
     recipe = recipe.replace(epochs=epochs, train_corruption=train_corruption, sequences=sequences, seed=seed,
-                            worlds=worlds, photometric=photometric, speed_balance=speed_balance,
+                            worlds=worlds, photometric=photometric, speed_balance=speed_balance, ema=ema,
                             image_height=image_size[0] if image_size else None,
                             image_width=image_size[1] if image_size else None)
     from viobench.data.embedded import SPLITS
@@ -321,6 +344,7 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     log_path = out / "train_log.txt"
     ckpt = out / "checkpoint.pt"
     opt = torch.optim.AdamW(net.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    averaged = _weight_average(net, recipe.ema)
     L = seq_len_of(cfg)
     data = TrainingData(recipe.sequences, (cfg.image_width, cfg.image_height), L, dataset=dataset, root=root,
                         cache=True, worlds=recipe.worlds)
@@ -349,7 +373,12 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         state = _torch_load(ckpt)
         if not isinstance(state, dict) or not {"model", "optimizer", "scheduler", "torch_rng"} <= set(state):
             raise CheckpointError(f"{ckpt}: not a viobench training checkpoint (keys {sorted(state)[:6]})")
+        if averaged is not None and "ema" not in state:
+            raise CheckpointError(f"{ckpt}: the recipe averages the weights (ema {recipe.ema}) but the checkpoint "
+                                  "holds no average")
         _load_state(net, state["model"], ckpt)
+        if averaged is not None:
+            averaged.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"].cpu())
@@ -366,6 +395,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     def save_ckpt() -> None:
         state = {"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                  "torch_rng": torch.get_rng_state()}
+        if averaged is not None:
+            state["ema"] = averaged.state_dict()
         _atomic_torch_save(state, ckpt)
         _atomic_json({"format": CKPT_FORMAT, "model": model, "config": cfg_dict, "recipe": recipe.to_dict(),
                       "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "history": history,
@@ -375,6 +406,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
     t_start = time.time() - spent  # `seconds` in the history count the training time across resumes
     stopped = False
     adapter = _Adapter(model, net)
+    shipped = net if averaged is None else averaged.module  # what is validated, kept and shipped
+    judge = adapter if averaged is None else _Adapter(model, shipped)
     best = out / "best.pt"
     while epoch < recipe.epochs and not stopped:
         index = training_index(data, recipe, L, epoch)
@@ -399,6 +432,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
                 torch.nn.utils.clip_grad_norm_(net.parameters(), recipe.grad_clip)
             opt.step()
             sched.step()
+            if averaged is not None:
+                averaged.update_parameters(net)
             step += 1
             batch_in_epoch = b + 1
             running.append({k: float(v) for k, v in parts.items()})
@@ -413,14 +448,16 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         if stopped and batch_in_epoch < steps_per_epoch:
             save_ckpt()
             break
-        val = validate(adapter, data, recipe, dev)
+        if averaged is not None:
+            _sync_temperature(shipped, net)
+        val = validate(judge, data, recipe, dev)
         ep = {"epoch": epoch + 1, "step": step, "seconds": round(time.time() - t_start, 1),
               "train": {k: float(np.mean([r[k] for r in running])) for k in running[0]} if running else {},
               "val": val}
         prev = [h["val"]["mean"]["rpe_trans_m"] for h in history]
         ep["best"] = not prev or val["mean"]["rpe_trans_m"] < min(prev)
         if ep["best"]:
-            _atomic_torch_save(net.state_dict(), best)
+            _atomic_torch_save(shipped.state_dict(), best)
         history.append(ep)
         m = val["mean"]
         _log(f"epoch {epoch + 1}: train loss {ep['train'].get('total', float('nan')):.4f}, val ATE "
@@ -438,8 +475,8 @@ def train(model: str, recipe: Recipe | str = "cpu", out: str | Path | None = Non
         chosen = history[-1] if history else None
         if recipe.keep == "best" and history and best.is_file():
             chosen = [h for h in history if h.get("best")][-1]
-            _load_state(net, _torch_load(best), best)
-        save_weights(net, final, model, recipe.to_dict(), chosen["val"] if chosen else None,
+            _load_state(shipped, _torch_load(best), best)
+        save_weights(shipped, final, model, recipe.to_dict(), chosen["val"] if chosen else None,
                      extra={"history": history, "steps": step, "epoch": chosen["epoch"] if chosen else None})
         summary["weights"] = str(final)
         if install:

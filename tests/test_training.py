@@ -221,3 +221,36 @@ def test_train_cli_image_size_sets_the_networks_resolution(tmp_path, capsys):
     for bad in ("48", "48x16", "ax160"):
         assert main(base + ["--image-size", bad, "--max-steps", "1"]) == 2
         assert "--image-size" in capsys.readouterr().err
+
+
+def test_weight_average_is_the_ema_of_the_steps_and_resumes(tmp_path):
+    """`ema` ships d E + (1 - d) W over the optimiser steps (checked against the formula over the raw weights
+    of each step, read from per-step resumes) and leaves the raw training trajectory as it was."""
+    d, n = 0.6, 4
+    r = tiny_recipe(epochs=1, pairs_per_epoch=16, checkpoint_every=1, keep="last", ema=d)
+    out = tmp_path / "ema"
+    raws = []
+    for k in range(1, n + 1):
+        s = tiny_train("proposed", out, recipe=r, max_steps=k, resume=k > 1, threads=1)
+        raws.append({q: v.clone() for q, v in T._torch_load(out / "checkpoint.pt")["model"].items()})
+    assert s["finished"] and s["step"] == n
+    expect = dict(raws[0])
+    for w in raws[1:]:
+        expect = {q: d * expect[q] + (1 - d) * w[q] if w[q].is_floating_point() else w[q] for q in w}
+    shipped, meta = T.load_weights(s["weights"], "proposed", config=TINY)
+    got = shipped.state_dict()
+    floats = [q for q, v in expect.items() if v.is_floating_point() and q != "fusion.gate.temperature"]
+    for q in floats:
+        assert torch.allclose(got[q], expect[q], atol=1e-6), q
+    assert meta["recipe"]["ema"] == d
+    assert any(not torch.allclose(got[q], raws[-1][q]) for q in floats)  # the average is not the last step
+    # the gate temperature is the schedule's at the last step, not an average of it
+    assert float(got["fusion.gate.temperature"]) == pytest.approx(float(raws[-1]["fusion.gate.temperature"]))
+    # averaging reads the weights only: the raw trajectory equals a run without it
+    plain = tiny_train("proposed", tmp_path / "plain", recipe=r.replace(ema=0.0), threads=1)
+    assert plain["finished"] and "ema" not in T.load_weights(plain["weights"], "proposed", config=TINY)[1]["recipe"]
+    raw_plain = T._torch_load(tmp_path / "plain" / "checkpoint.pt")["model"]
+    for q in floats:
+        assert torch.allclose(raw_plain[q], raws[-1][q], atol=1e-6), q
+    with pytest.raises(ValueError, match="ema is a decay"):
+        T.Recipe(ema=1.0)

@@ -4,7 +4,7 @@ on the test split, write the ablation table). See docs/TRAINING.md.
     viobench train --model M [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                    [--device auto|cpu|cuda] [--resume] [--out DIR] [--train-corruption C[,C2...]]
                    [--sequences 00,01,...] [--max-steps N] [--threads N] [--seed S] [--worlds N] [--photometric P]
-                   [--speed-balance B] [--image-size HxW] [--no-install] [--quiet]
+                   [--speed-balance B] [--image-size HxW] [--ema D] [--no-install] [--quiet]
     viobench ablation [--recipe cpu|ablation|paper] [--epochs N] [--dataset embedded|kitti --root R]
                       [--device auto|cpu|cuda] [--threads N] [--seeds 0,1,2] [--corruption none[,all]]
                       [--corruption-seeds 0[,1,2]] [--raw-root RAW] [--out DIR] [--train-out DIR]
@@ -38,7 +38,7 @@ def _train(args: argparse.Namespace) -> int:
                       sequences=csv_list(args.sequences) or None, max_steps=args.max_steps, progress=not args.quiet,
                       install=not args.no_install, threads=args.threads or None, seed=args.seed,
                       worlds=args.worlds, photometric=args.photometric, speed_balance=args.speed_balance,
-                      image_size=_image_size(args.image_size))
+                      image_size=_image_size(args.image_size), ema=args.ema)
     if summary["history"]:
         m = summary["history"][-1]["val"]["mean"]
         print(f"{args.model}: epoch {summary['epoch']}, step {summary['step']}; validation ATE "
@@ -168,6 +168,9 @@ def add_parser(subparsers) -> None:
                    help="draw the epoch's windows with weight count^-B over 0.25 m/frame bins of their ground-truth "
                         "speed (0 to 1: 0 keeps the split's speeds, evenly spaced; 1 makes every speed bin equally "
                         "likely; default: the recipe's, 0)")
+    p.add_argument("--ema", type=float, default=None, metavar="D",
+                   help="validate, keep and ship the exponential moving average of the weights over the optimiser "
+                        "steps with decay D in (0, 1), e.g. 0.999 (0: the trained weights; default: the recipe's, 0)")
     p.set_defaults(func=_train)
 
     a = subparsers.add_parser("ablation", help="train the missing ablation variants (every training seed), run "
