@@ -221,6 +221,11 @@ def _read_sidecar(path: Path, fmt: str) -> dict:
     return meta
 
 
+def read_sidecar(path: str | Path) -> dict:
+    """The checked sidecar of a weights file written by `save_weights` (its model, config, recipe, sha256)."""
+    return _read_sidecar(Path(path), FORMAT)
+
+
 def _torch_load(path: Path, device="cpu"):
     import torch
 

@@ -6,7 +6,8 @@
 
 Each JSON argument is a filter setting (`--config` keys of `proposed`, over its registry defaults). Every
 (weights, setting) pair runs the cells (default: the validation tails of 05, 06 and 09, never trained on)
-through `viobench.runner.run_cell` as `viobench run --model proposed --config weights=W,...` does, except
+through `viobench.runner.run_cell` as `viobench run --model M --config weights=W,...` does (M, `proposed` or a
+Table 3 variant, is the model named in W's sidecar; the registry defaults are M's), except
 that the network's MC-dropout outputs of each frame are stored the first time (`--cache`, default
 ~/.cache/viobench/filter-sweep) and reused for the other settings: the network is seeded per episode, so
 they are the same outputs, and the default setting reproduces `viobench run`'s records. Printed per
@@ -46,12 +47,17 @@ def parse_cells(text: str) -> list[tuple[str, tuple[int, int] | None]]:
 
 def run_one(job: tuple) -> dict:
     """The figures of every (corruption, cell) for one weights file and one filter setting."""
-    from viobench.baselines.proposed import FILTER_DEFAULTS, ProposedVio
+    from viobench.baselines.learned import read_sidecar
+    from viobench.baselines.proposed import ProposedVio
     from viobench.cells import make_cells
     from viobench.geometry import invert, pose_to_vec
+    from viobench.registry import get_model_entry
     from viobench.runner import run_cell
 
     weights, setting, cells, corruptions, cache_dir, oracle = job
+    name = read_sidecar(Path(weights))["model"]  # proposed or a Table 3 variant
+    if not name.startswith("proposed"):
+        raise SystemExit(f"{weights} holds weights of {name!r}, not of proposed or one of its variants")
     digest = hashlib.sha256(Path(weights).read_bytes()).hexdigest()[:16]
     folder = Path(cache_dir) / f"{Path(weights).stem}-{digest}"  # one folder per weights file's content
     folder.mkdir(parents=True, exist_ok=True)
@@ -82,7 +88,7 @@ def run_one(job: tuple) -> dict:
                 self.dirty = True
             return self.store[key]
 
-    config = {**FILTER_DEFAULTS, "weights": weights, **setting}
+    config = {**get_model_entry(name).defaults, "model": name, "weights": weights, **setting}
     if oracle is not None:
         config.setdefault("r_scale", 1.0)  # the oracle's 2 cm is its true noise
     rows = {}
@@ -93,7 +99,7 @@ def run_one(job: tuple) -> dict:
 
             poses = np.asarray(open_sequence(seq).poses)
         for c in corruptions:
-            cell = make_cells(["proposed"], [c], sequences=[seq], frames=frames, progress=False,
+            cell = make_cells([name], [c], sequences=[seq], frames=frames, progress=False,
                               model_config={"weights": weights})[0]
             made = {}
 

@@ -276,13 +276,13 @@ def test_a_really_read_only_store(tmp_path):
 def test_a_stored_cell_that_ran_other_weights_is_run_again(tmp_path):
     """Weights are not part of a cell's identity, so the grid compares each stored learned-model record's
     weights_sha256 with the weights the model would load now (here the package's shipped `proposed`)."""
-    from viobench.baselines.learned import _read_sidecar, FORMAT, find_weights
+    from viobench.baselines.learned import find_weights, read_sidecar
     from viobench.cells import Cell
     from viobench.grid import stale_weights
     from viobench.leaderboard.demo import synthetic_record
     from viobench.store import ResultStore
 
-    shipped = _read_sidecar(find_weights("proposed"), FORMAT)["sha256"]
+    shipped = read_sidecar(find_weights("proposed"))["sha256"]
     cells, recs = [], []
     for seq, model, ran in (("04", "proposed", "0" * 64), ("07", "proposed", shipped), ("10", "stereo-vo", "0" * 64),
                             ("04", "proposed-vision-only", "0" * 64)):
