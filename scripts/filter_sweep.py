@@ -11,8 +11,8 @@ Table 3 variant, is the model named in W's sidecar; the registry defaults are M'
 that the network's MC-dropout outputs of each frame are stored the first time (`--cache`, default
 ~/.cache/viobench/filter-sweep) and reused for the other settings: the network is seeded per episode, so
 they are the same outputs, and the default setting reproduces `viobench run`'s records. Printed per
-setting: each network's mean t_rel (%) / RPE-trans (m) over the cells, then the mean ± std over networks
-of t_rel, RPE-trans, RPE-rot, NEES and 2σ coverage.
+setting: each network's t_rel (%) / RPE-trans (m) / RPE-rot (deg) / NEES / 2σ coverage per cell and its mean
+t_rel / RPE-trans over the cells, then the mean ± std over networks of the five figures.
 
 `--oracle-scale K` is a diagnostic that reads ground truth: the network is replaced by the true relative
 pose with its translation x K plus 2 cm of noise, to see whether the filter can learn a known scale from
@@ -148,22 +148,28 @@ def main() -> None:
     jobs = [(w, s, cells, corruptions, a.cache, a.oracle_scale) for s in settings for w in weights]
     with Pool(max(1, a.jobs)) as pool:
         results = pool.map(run_one, jobs, chunksize=1)
+    stems = [Path(w).stem for w in weights]
+    labels = [f"{Path(w).parent.name}/{st}" if stems.count(st) > 1 else st for w, st in zip(weights, stems)]
     for i, s in enumerate(settings):
         print(json.dumps(s))
         means = {c: [] for c in corruptions}
         for j, w in enumerate(weights):
             rows = results[i * len(weights) + j]
-            line = f"  {Path(w).stem}"
+            line, details = f"  {labels[j]}", []
             for c in corruptions:
                 got = [rows[(c, q, f)] for q, f in cells]
-                if any(g is None for g in got):
-                    line += f" | {c} FAILED"
+                for (q, f), g in zip(cells, got):
+                    span = f":{f[0]}:{f[1]}" if f else ""
+                    shown = "FAILED" if g is None else " / ".join("n/a" if x is None else f"{x:.4g}" for x in g[:5])
+                    details.append(f"    {q}{span} {c}: {shown}")
+                if any(g is None or None in g[:5] for g in got):
+                    line += f" | {c} FAILED or undefined (a cell too short for t_rel?)"
                     continue
                 m = np.array([g[:5] for g in got]).mean(0)
                 means[c].append(m)
                 scales = " scale " + " ".join(f"{g[5]:.3f}" for g in got) if len(got[0]) > 5 else ""
                 line += f" | {c} {m[0]:.2f} / {m[1]:.4f}{scales}"
-            print(line)
+            print("\n".join([line, *details]))
         for c in corruptions:
             if means[c]:
                 a2 = np.array(means[c])
