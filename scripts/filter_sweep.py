@@ -47,7 +47,7 @@ def parse_cells(text: str) -> list[tuple[str, tuple[int, int] | None]]:
 
 def run_one(job: tuple) -> dict:
     """The figures of every (corruption, cell) for one weights file and one filter setting."""
-    from viobench.baselines.learned import read_sidecar
+    from viobench.baselines.learned import ABLATION_MODELS, read_sidecar
     from viobench.baselines.proposed import ProposedVio
     from viobench.cells import make_cells
     from viobench.geometry import invert, pose_to_vec
@@ -55,8 +55,8 @@ def run_one(job: tuple) -> dict:
     from viobench.runner import run_cell
 
     weights, setting, cells, corruptions, cache_dir, oracle = job
-    name = read_sidecar(Path(weights))["model"]  # proposed or a Table 3 variant
-    if not name.startswith("proposed"):
+    name = read_sidecar(Path(weights))["model"]
+    if name not in ABLATION_MODELS:  # proposed and its Table 3 variants
         raise SystemExit(f"{weights} holds weights of {name!r}, not of proposed or one of its variants")
     digest = hashlib.sha256(Path(weights).read_bytes()).hexdigest()[:16]
     folder = Path(cache_dir) / f"{Path(weights).stem}-{digest}"  # one folder per weights file's content
